@@ -1,0 +1,139 @@
+"""The ``megovista`` command line (DESIGN 9). Exit codes: 0 success, 2 bad input, 1 otherwise."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Callable, Sequence
+
+from megovista_core.errors import InputError, MegovistaError
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = text.lower().split("x")
+        return int(w), int(h)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be WxH, e.g. 800x800, got {text!r}") from None
+
+
+def cmd_simulate(a: argparse.Namespace) -> int:
+    from megovista_core.sim.episode import SimConfig, simulate_episode
+
+    cfg = SimConfig(seed=a.seed, day=a.day, seconds=a.seconds, fps=a.fps, width=a.size[0],
+                    height=a.size[1], bystanders=a.bystanders,
+                    calibration_capture=a.calibration_capture)
+    report = simulate_episode(cfg, Path(a.out), progress=_progress_printer("simulate"))
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+def cmd_validate(a: argparse.Namespace) -> int:
+    from megovista_core.recording.validate import validate_recording
+
+    summary = validate_recording(Path(a.recording))
+    print(summary.text())
+    return 0
+
+
+def cmd_handeye(a: argparse.Namespace) -> int:
+    from megovista_core.eval.handeye import handeye_from_folders
+
+    result = handeye_from_folders(Path(a.labels), Path(a.reference))
+    Path(a.output).write_text(json.dumps(result.cluster_from_rig.to_dict(), indent=2) + "\n")
+    print(result.text())
+    return 0
+
+
+def cmd_eval(a: argparse.Namespace) -> int:
+    from megovista_core.eval.protocol import evaluate_episode, format_report
+
+    report = evaluate_episode(Path(a.labels), Path(a.reference), Path(a.cluster_from_rig),
+                              Path(a.recording))
+    print(json.dumps(report, indent=2) if a.json else format_report(report))
+    return 0
+
+
+def cmd_demo(a: argparse.Namespace) -> int:
+    from megovista_core.demo import run_demo
+
+    return run_demo(Path(a.out), seconds=a.seconds, size=a.size)
+
+
+def _progress_printer(stage: str) -> Callable[[float, str], None]:
+    """Progress lines on stderr: a bar on a terminal, plain lines elsewhere."""
+    tty = sys.stderr.isatty()
+    last = [-1]
+
+    def report(fraction: float, message: str = "") -> None:
+        pct = int(round(100 * max(0.0, min(1.0, fraction))))
+        if tty:
+            bar = "#" * (pct // 4) + "-" * (25 - pct // 4)
+            end = "\n" if pct >= 100 else ""
+            sys.stderr.write(f"\r{stage:>10} [{bar}] {pct:3d}% {message[:40]:<40}{end}")
+            sys.stderr.flush()
+        elif pct // 10 != last[0] // 10 or pct == 100 and last[0] != 100:
+            sys.stderr.write(f"{stage}: {pct}% {message}\n")
+        last[0] = pct
+
+    return report
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="megovista", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("simulate", help="write a synthetic episode with a mocap-like reference")
+    s.add_argument("out")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--day", type=int, default=0, help="capture day: fixes cluster_from_rig and the rig's calibration")
+    s.add_argument("--seconds", type=float, default=10.0)
+    s.add_argument("--fps", type=float, default=60.0)
+    s.add_argument("--size", type=_size, default=(800, 800), help="WxH of each camera")
+    s.add_argument("--bystanders", type=int, default=0)
+    s.add_argument("--calibration-capture", action="store_true",
+                   help="a hand-eye calibration capture (large rotations, no hands task)")
+    s.set_defaults(func=cmd_simulate)
+
+    v = sub.add_parser("validate", help="check a recording against the contract")
+    v.add_argument("recording")
+    v.set_defaults(func=cmd_validate)
+
+    h = sub.add_parser("handeye", help="solve cluster_from_rig from a calibration capture")
+    h.add_argument("labels")
+    h.add_argument("reference")
+    h.add_argument("-o", "--output", required=True)
+    h.set_defaults(func=cmd_handeye)
+
+    e = sub.add_parser("eval", help="score labels against a reference (DESIGN 5)")
+    e.add_argument("labels")
+    e.add_argument("reference")
+    e.add_argument("--cluster-from-rig", required=True)
+    e.add_argument("--recording", required=True)
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=cmd_eval)
+
+    d = sub.add_parser("demo", help="the main job on the embedded default (no servers)")
+    d.add_argument("out", nargs="?", default="demo")
+    d.add_argument("--seconds", type=float, default=4.0)
+    d.add_argument("--size", type=_size, default=(400, 400))
+    d.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except MegovistaError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
