@@ -23,6 +23,8 @@ from numpy.typing import NDArray
 Array = NDArray[np.float64]
 
 MODEL_NAME = "KANNALA_BRANDT4"
+_TABLE_SIZE = 1025  # nodes of the r(θ) table that brackets the inverse
+_SCAN_SIZE = 4097  # nodes of the scan of dr/dθ on [0, π] for θ_max
 
 
 def _poly(theta: Array, k: Array) -> Array:
@@ -38,23 +40,33 @@ def _dpoly(theta: Array, k: Array) -> Array:
 def max_valid_angle(k: Array) -> float:
     """First θ in (0, π] where ``dr/dθ`` reaches zero, or π if it never does.
 
+    ``dr/dθ`` is scanned on a fine grid of [0, π] for its first sign change, which is then
+    bisected to machine precision (``np.roots`` on the polynomial is unreliable when the
+    leading coefficients are tiny).
+
     Args:
         k: (4,) distortion coefficients.
 
     Returns:
-        The largest angle (radians) for which the model is a bijection from 0.
+        The largest angle (radians) for which the model is a bijection from 0; ``dr/dθ > 0``
+        on ``[0, θ_max)``.
     """
-    k = np.asarray(k, dtype=np.float64)
-    # dr/dθ = 1 + 3k1 θ² + 5k2 θ⁴ + 7k3 θ⁶ + 9k4 θ⁸, a polynomial in s = θ².
-    coeffs = [9 * k[3], 7 * k[2], 5 * k[1], 3 * k[0], 1.0]
-    roots = np.roots(np.trim_zeros(coeffs, "f")) if any(coeffs[:-1]) else np.array([])
-    best = math.pi
-    for s in roots:
-        if abs(s.imag) < 1e-12 and s.real > 0:
-            theta = math.sqrt(s.real)
-            if theta < best:
-                best = theta
-    return best
+    k = np.asarray(k, dtype=np.float64).reshape(4)
+    grid = np.linspace(0.0, math.pi, _SCAN_SIZE)
+    neg = np.flatnonzero(_dpoly(grid, k) <= 0.0)
+    if len(neg) == 0:
+        return math.pi
+    j = int(neg[0])  # >= 1 since dr/dθ(0) = 1
+    a, b = float(grid[j - 1]), float(grid[j])
+    for _ in range(200):
+        m = 0.5 * (a + b)
+        if m <= a or m >= b:
+            break
+        if _dpoly(np.array(m), k) > 0.0:
+            a = m
+        else:
+            b = m
+    return a
 
 
 @dataclass(frozen=True)
@@ -101,33 +113,52 @@ class KannalaBrandt:
     def theta_from_radius(self, r: Array, iters: int = 30) -> tuple[Array, Array]:
         """Invert ``r(θ)`` by safeguarded Newton iterations.
 
+        The root is first bracketed in a table of ``r`` on ``[0, θ_max]`` (where ``r`` is
+        monotone); Newton steps are kept inside that shrinking bracket, and a step that leaves
+        it, meets ``r' = 0`` or fails to halve the step before the last is replaced by
+        bisection (Numerical Recipes' ``rtsafe``).
+
         Args:
             r: (...) distorted normalised radii (>= 0).
             iters: maximum Newton iterations.
 
         Returns:
-            (θ, valid) where valid is False where ``r`` exceeds ``r(θ_max)``.
+            (θ, valid): (...) angles in [0, θ_max], radians, and a mask that is False where
+            ``r`` exceeds ``r(θ_max)`` (or is negative or not finite).
         """
         r = np.asarray(r, dtype=np.float64)
         tmax = self.theta_max
         rmax = float(_poly(np.array(tmax), self.k))
-        valid = (r >= 0) & (r <= rmax) & np.isfinite(r)
+        # A relative 1e-12 slack keeps the pixel of a ray at exactly θ_max valid despite the
+        # rounding of (u - cx) / fx.
+        valid = (r >= 0) & (r <= rmax * (1.0 + 1e-12)) & np.isfinite(r)
         rc = np.clip(np.where(valid, r, 0.0), 0.0, rmax)
-        # Start from the equidistant guess, clipped to the valid domain.
-        theta = np.clip(rc, 0.0, tmax)
-        lo = np.zeros_like(theta)
-        hi = np.full_like(theta, tmax)
+        # Bracket and start from a table of r on [0, θ_max], where r increases monotonically:
+        # Newton then starts within one cell of the root (θ = r is far off for steep lenses).
+        grid = np.linspace(0.0, tmax, _TABLE_SIZE)
+        rg = _poly(grid, self.k)
+        i = np.clip(np.searchsorted(rg, rc, side="right") - 1, 0, _TABLE_SIZE - 2)
+        lo, hi = grid[i], grid[i + 1]
+        span = rg[i + 1] - rg[i]
+        frac = np.clip((rc - rg[i]) / np.where(span > 0, span, 1.0), 0.0, 1.0)
+        theta = lo + frac * (hi - lo)
+        dx = hi - lo  # last step
+        dx_old = dx.copy()  # the step before it
         for _ in range(iters):
             f = _poly(theta, self.k) - rc
             # Bracket update keeps Newton inside [lo, hi] where r is monotone.
             hi = np.where(f > 0, theta, hi)
             lo = np.where(f <= 0, theta, lo)
             d = _dpoly(theta, self.k)
-            step = np.where(d > 1e-12, f / np.where(d > 1e-12, d, 1.0), 0.0)
-            new = theta - step
-            bad = (new < lo) | (new > hi) | ~np.isfinite(new)
-            new = np.where(bad, 0.5 * (lo + hi), new)
-            if np.all(np.abs(new - theta) < 1e-15):
+            flat = d <= 1e-12
+            new = theta - f / np.where(flat, 1.0, d)
+            # Bisect where r' vanishes (θ_max), Newton leaves the bracket or converges slower
+            # than bisection would (it can otherwise ping-pong across a concave r).
+            bad = (flat | (new < lo) | (new > hi) | ~np.isfinite(new)
+                   | (np.abs(2.0 * f) > np.abs(dx_old * d)))
+            new = np.where(f == 0, theta, np.where(bad, 0.5 * (lo + hi), new))
+            dx_old, dx = dx, np.abs(new - theta)
+            if np.all(dx < 1e-15):
                 theta = new
                 break
             theta = new

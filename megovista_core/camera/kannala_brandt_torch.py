@@ -7,6 +7,8 @@ and differentiable with respect to both points and parameters. ``params`` is the
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -49,32 +51,108 @@ def project(params: Tensor, points: Tensor) -> Tensor:
     return torch.stack([u, v], dim=-1)
 
 
-def unproject(params: Tensor, uv: Tensor, iters: int = 20) -> Tensor:
-    """Unit bearing rays of pixels, by Newton iterations on ``r(θ)``.
+def theta_max(k: Tensor, scan: int = 1025, bisect: int = 60) -> Tensor:
+    """First θ in (0, π] where ``dr/dθ`` reaches zero, or π (as the numpy model).
 
-    The Newton solve runs without gradient; one final implicit-function step restores the
-    exact derivative of θ with respect to pixels and parameters.
+    Args:
+        k: (..., 4) distortion coefficients (no gradient is taken).
+        scan: grid nodes on [0, π] scanned for the first sign change of ``dr/dθ``.
+        bisect: bisection steps refining it.
+
+    Returns:
+        (...) angles, radians, with ``dr/dθ > 0`` on ``[0, θ_max)``.
+    """
+    with torch.no_grad():
+        kd = k.detach()[..., None, :]  # (..., 1, 4) against the grid (S,)
+        grid = torch.linspace(0.0, math.pi, scan, dtype=k.dtype, device=k.device)
+        neg = _dpoly(grid, kd) <= 0  # (..., S)
+        idx = torch.arange(scan, device=k.device).expand(neg.shape)
+        j = torch.where(neg, idx, torch.full_like(idx, scan)).amin(-1)  # (...)
+        none = j >= scan
+        j = j.clamp(1, scan - 1)
+        a, b = grid[j - 1], grid[j]
+        kk = k.detach()
+        for _ in range(bisect):
+            m = 0.5 * (a + b)
+            pos = _dpoly(m, kk) > 0
+            a = torch.where(pos, m, a)
+            b = torch.where(pos, b, m)
+        return torch.where(none, torch.full_like(a, math.pi), a)
+
+
+def _solve_theta(r: Tensor, k: Tensor, iters: int, table: int = 257) -> Tensor:
+    """θ in [0, θ_max] with r(θ) = r (clamped to r(θ_max) beyond), without gradient.
+
+    The root is bracketed in a table of r on [0, θ_max]; Newton steps stay inside the
+    shrinking bracket and fall back to bisection as in the numpy model (``rtsafe``).
+    """
+    with torch.no_grad():
+        kd = k.detach()
+        tmax = theta_max(kd)  # (P...)
+        u = torch.linspace(0.0, 1.0, table, dtype=r.dtype, device=r.device)
+        grid = tmax[..., None] * u  # (P..., T)
+        rg = _poly(grid, kd[..., None, :])
+        batch = torch.broadcast_shapes(r.shape, tmax.shape)
+        rb = r.detach().expand(batch).contiguous()
+        rmax = rg[..., -1].expand(batch)
+        rc = torch.minimum(rb.clamp_min(0.0), rmax)
+        if rg.dim() == 1:
+            i = (torch.searchsorted(rg, rc, right=True) - 1).clamp(0, table - 2)
+            lo, hi, r_lo, r_hi = grid[i], grid[i + 1], rg[i], rg[i + 1]
+        else:
+            rgb = rg.expand(batch + (table,)).contiguous()
+            g = grid.expand(batch + (table,))
+            i = (torch.searchsorted(rgb, rc[..., None], right=True) - 1).clamp(0, table - 2)
+            lo, hi = g.gather(-1, i)[..., 0], g.gather(-1, i + 1)[..., 0]
+            r_lo, r_hi = rgb.gather(-1, i)[..., 0], rgb.gather(-1, i + 1)[..., 0]
+        span = r_hi - r_lo
+        frac = ((rc - r_lo) / torch.where(span > 0, span, torch.ones_like(span))).clamp(0.0, 1.0)
+        theta = lo + frac * (hi - lo)
+        dx = hi - lo
+        dx_old = dx.clone()
+        for _ in range(iters):
+            f = _poly(theta, kd) - rc
+            hi = torch.where(f > 0, theta, hi)
+            lo = torch.where(f <= 0, theta, lo)
+            d = _dpoly(theta, kd)
+            flat = d <= 1e-12
+            new = theta - f / torch.where(flat, torch.ones_like(d), d)
+            bad = (flat | (new < lo) | (new > hi) | ~torch.isfinite(new)
+                   | ((2.0 * f).abs() > (dx_old * d).abs()))
+            new = torch.where(f == 0, theta, torch.where(bad, 0.5 * (lo + hi), new))
+            dx_old, dx = dx, (new - theta).abs()
+            theta = new
+            if bool((dx < 1e-15).all()):
+                break
+        return theta
+
+
+def unproject(params: Tensor, uv: Tensor, iters: int = 20) -> Tensor:
+    """Unit bearing rays of pixels, by safeguarded Newton iterations on ``r(θ)``.
+
+    The solve runs without gradient (bracketed Newton on ``[0, θ_max]``, as the numpy model);
+    one implicit-function step then restores the exact derivative of θ with respect to pixels
+    and parameters without changing its value.
 
     Args:
         params: (8,) or (..., 8) parameters.
         uv: (..., 2) pixels.
-        iters: Newton iterations.
+        iters: maximum Newton iterations.
 
     Returns:
-        (..., 3) unit rays in the camera frame.
+        (..., 3) unit rays in the camera frame. Validity is not checked here: pixels beyond
+        ``r(θ_max)`` get the ray at ``θ_max`` (see the numpy model for the mask).
     """
     mx = (uv[..., 0] - params[..., 2]) / params[..., 0]
     my = (uv[..., 1] - params[..., 3]) / params[..., 1]
     r = torch.sqrt((mx * mx + my * my).clamp_min(torch.finfo(uv.dtype).tiny))
     k = params[..., 4:8]
-    with torch.no_grad():
-        theta = r.detach().clone()
-        kd = k.detach()
-        rd = r.detach()
-        for _ in range(iters):
-            theta = theta - (_poly(theta, kd) - rd) / _dpoly(theta, kd)
-    # Implicit differentiation: θ* + (r - r(θ*)) / r'(θ*) has the right value and gradient.
-    theta = theta + (r - _poly(theta, k)) / _dpoly(theta, k)
+    theta = _solve_theta(r, k, iters)
+    # Implicit differentiation: dθ = (dr - ∂r/∂k dk) / r'(θ*); the value stays θ*.
+    res = r - _poly(theta, k)
+    d = _dpoly(theta, k.detach()).detach()
+    d = torch.where(d > 1e-12, d, torch.full_like(d, 1e-12))
+    theta = theta + (res - res.detach()) / d
     s = torch.sin(theta)
     inv = s / r
     return torch.stack([mx * inv, my * inv, torch.cos(theta)], dim=-1)

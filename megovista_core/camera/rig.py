@@ -55,6 +55,9 @@ class RigCalibration:
         cameras: name -> camera, ``mid`` first.
         imu_from_rig: IMU extrinsics (``None`` for a rig without an IMU).
         time_offset_ns: added to IMU timestamps to put them on the camera clock.
+        rig_frame: always ``mid``.
+        extra: further top-level keys (JSON values), kept through ``from_dict``/``to_dict``;
+            e.g. ``imu_noise`` from a Kalibr import.
     """
 
     cameras: dict[str, CameraCalibration]
@@ -95,6 +98,9 @@ class RigCalibration:
             out["imu"] = {"imu_from_rig": self.imu_from_rig.to_dict(),
                           "time_offset_ns": int(self.time_offset_ns)}
         out["rig_frame"] = self.rig_frame
+        # Unknown top-level keys read by from_dict (e.g. imu_noise) are written back.
+        for key, value in self.extra.items():
+            out.setdefault(key, value)
         return out
 
     def to_json(self) -> str:
@@ -133,7 +139,8 @@ class RigCalibration:
         for key in ("format_version", "cameras", "rig_frame"):
             if key not in d:
                 raise fail(key, "required key missing", f"calibration has no '{key}'")
-        if d["format_version"] != FORMAT_VERSION:
+        fv = d["format_version"]
+        if not isinstance(fv, int) or isinstance(fv, bool) or fv != FORMAT_VERSION:
             raise fail("format_version", f"must be {FORMAT_VERSION}",
                        f"unsupported calibration format_version {d['format_version']!r}")
         if d["rig_frame"] != "mid":
