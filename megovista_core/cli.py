@@ -6,9 +6,10 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
 
 from megovista_core.errors import InputError, MegovistaError
+from megovista_core.progress import progress_printer
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -24,8 +25,9 @@ def cmd_simulate(a: argparse.Namespace) -> int:
 
     cfg = SimConfig(seed=a.seed, day=a.day, seconds=a.seconds, fps=a.fps, width=a.size[0],
                     height=a.size[1], bystanders=a.bystanders,
-                    calibration_capture=a.calibration_capture)
-    report = simulate_episode(cfg, Path(a.out), progress=_progress_printer("simulate"))
+                    calibration_capture=a.calibration_capture, mocap_noise=a.mocap_noise,
+                    with_imu=not a.no_imu, workers=a.workers)
+    report = simulate_episode(cfg, Path(a.out), progress=progress_printer("simulate"))
     print(json.dumps(report, indent=2))
     return 0
 
@@ -62,25 +64,6 @@ def cmd_demo(a: argparse.Namespace) -> int:
     return run_demo(Path(a.out), seconds=a.seconds, size=a.size)
 
 
-def _progress_printer(stage: str) -> Callable[[float, str], None]:
-    """Progress lines on stderr: a bar on a terminal, plain lines elsewhere."""
-    tty = sys.stderr.isatty()
-    last = [-1]
-
-    def report(fraction: float, message: str = "") -> None:
-        pct = int(round(100 * max(0.0, min(1.0, fraction))))
-        if tty:
-            bar = "#" * (pct // 4) + "-" * (25 - pct // 4)
-            end = "\n" if pct >= 100 else ""
-            sys.stderr.write(f"\r{stage:>10} [{bar}] {pct:3d}% {message[:40]:<40}{end}")
-            sys.stderr.flush()
-        elif pct // 10 != last[0] // 10 or pct == 100 and last[0] != 100:
-            sys.stderr.write(f"{stage}: {pct}% {message}\n")
-        last[0] = pct
-
-    return report
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="megovista", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -94,7 +77,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--size", type=_size, default=(800, 800), help="WxH of each camera")
     s.add_argument("--bystanders", type=int, default=0)
     s.add_argument("--calibration-capture", action="store_true",
-                   help="a hand-eye calibration capture (large rotations, no hands task)")
+                   help="a hand-eye calibration capture (large rotations about all axes)")
+    s.add_argument("--mocap-noise", action="store_true", help="add marker-mocap noise to the reference")
+    s.add_argument("--no-imu", action="store_true", help="a rig without an IMU (no /imu topic)")
+    s.add_argument("--workers", type=int, default=0, help="rendering processes (0: all cores)")
     s.set_defaults(func=cmd_simulate)
 
     v = sub.add_parser("validate", help="check a recording against the contract")

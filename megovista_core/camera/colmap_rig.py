@@ -11,7 +11,8 @@ Facts about pycolmap 4.2.1 that the head stage depends on (checked by
   export must be made with ``pixel_offset=0.0`` — never mix the two.
 * **Same model in front of the camera.** ``OPENCV_FISHEYE`` with
   ``[fx, fy, cx, cy, k1, k2, k3, k4]`` is our Kannala–Brandt model: ``Camera.img_from_cam``
-  agrees with :meth:`KannalaBrandt.project` to ~1e-10 px for θ < 90°.
+  agrees with :meth:`KannalaBrandt.project` (+0.5 px) to better than 1e-9 px for every
+  θ < 90° (measured ~2e-13 px, up to 90° - 1e-6°), and ``cam_ray_from_img`` with our rays.
 * **Nothing at or behind the image plane (θ >= 90°, z <= 0).** COLMAP's fisheye model goes
   through the normalised plane ``(x/z, y/z)`` and ``θ = atan(r)``, not ``atan2``:
 
@@ -26,10 +27,11 @@ Facts about pycolmap 4.2.1 that the head stage depends on (checked by
     from the axis), despite ``cam_ray_from_img``'s docstring about back-facing rays (that is
     for the spherical models, not ``OPENCV_FISHEYE``).
 
-  So every keypoint whose ray is at θ >= 90° (and, for conditioning, a margin below it) must be
-  dropped before it reaches COLMAP (features, matches, PnP), and 3D points behind a camera's
-  image plane cannot be observed by COLMAP's bundle adjustment; use our own rays
-  (:meth:`KannalaBrandt.unproject`) and :mod:`megovista_core.geometry.triangulation` there.
+  So every keypoint whose ray is at θ >= 90° must be dropped (or kept out of COLMAP) before it
+  reaches COLMAP (features, matches, PnP): COLMAP would unproject it to a wrong ray without any
+  error. Observations of 3D points behind a camera's image plane cannot be expressed in COLMAP
+  either (its projection gives None/NaN there); for those use our own rays
+  (:meth:`KannalaBrandt.unproject`) and :mod:`megovista_core.geometry.triangulation`.
 """
 
 from __future__ import annotations

@@ -144,6 +144,7 @@ class KannalaBrandt:
         theta = lo + frac * (hi - lo)
         dx = hi - lo  # last step
         dx_old = dx.copy()  # the step before it
+        active = np.ones(theta.shape, dtype=bool)
         for _ in range(iters):
             f = _poly(theta, self.k) - rc
             # Bracket update keeps Newton inside [lo, hi] where r is monotone.
@@ -156,12 +157,14 @@ class KannalaBrandt:
             # than bisection would (it can otherwise ping-pong across a concave r).
             bad = (flat | (new < lo) | (new > hi) | ~np.isfinite(new)
                    | (np.abs(2.0 * f) > np.abs(dx_old * d)))
-            new = np.where(f == 0, theta, np.where(bad, 0.5 * (lo + hi), new))
+            # Converged elements are frozen: the step test would otherwise bisect them away
+            # while others in the batch still iterate.
+            new = np.where(active & (f != 0), np.where(bad, 0.5 * (lo + hi), new), theta)
             dx_old, dx = dx, np.abs(new - theta)
-            if np.all(dx < 1e-15):
-                theta = new
-                break
             theta = new
+            active &= dx >= 1e-15
+            if not active.any():
+                break
         return theta, valid
 
     # ------------------------------------------------------------------ model

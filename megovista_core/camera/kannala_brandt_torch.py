@@ -110,6 +110,7 @@ def _solve_theta(r: Tensor, k: Tensor, iters: int, table: int = 257) -> Tensor:
         theta = lo + frac * (hi - lo)
         dx = hi - lo
         dx_old = dx.clone()
+        active = torch.ones_like(theta, dtype=torch.bool)
         for _ in range(iters):
             f = _poly(theta, kd) - rc
             hi = torch.where(f > 0, theta, hi)
@@ -119,10 +120,12 @@ def _solve_theta(r: Tensor, k: Tensor, iters: int, table: int = 257) -> Tensor:
             new = theta - f / torch.where(flat, torch.ones_like(d), d)
             bad = (flat | (new < lo) | (new > hi) | ~torch.isfinite(new)
                    | ((2.0 * f).abs() > (dx_old * d).abs()))
-            new = torch.where(f == 0, theta, torch.where(bad, 0.5 * (lo + hi), new))
+            # Converged elements are frozen (see the numpy model).
+            new = torch.where(active & (f != 0), torch.where(bad, 0.5 * (lo + hi), new), theta)
             dx_old, dx = dx, (new - theta).abs()
             theta = new
-            if bool((dx < 1e-15).all()):
+            active = active & (dx >= 1e-15)
+            if not bool(active.any()):
                 break
         return theta
 

@@ -17,7 +17,7 @@ import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
+
 
 import cv2
 import numpy as np
@@ -37,8 +37,10 @@ from megovista_core.sim.render import Renderer, RenderOutput
 from megovista_core.sim.rig_model import SimDevice, make_device
 from megovista_core.sim.scene import TABLE_TOP_Z, build_scene
 
-Progress = Callable[[float, str], None]
+from megovista_core.progress import Progress, silent
 REFERENCE_RATE_HZ = 120.0
+# Marker-based mocap noise, used with ``SimConfig.mocap_noise`` (off by default so that labels
+# built from truth/ score ≈ 0 and every error a benchmark reports is the pipeline's own).
 MOCAP_POS_NOISE = 1e-4        # m
 MOCAP_ROT_NOISE = np.radians(0.01)
 MOCAP_JOINT_NOISE = 3e-4      # m
@@ -57,6 +59,7 @@ class SimConfig:
         imu_rate_hz: IMU rate; with_imu: write the /imu topic.
         cameras: the rig's cameras.
         image_format: ``jpeg`` or ``png``. jpeg_quality: 1–100.
+        mocap_noise: add marker-mocap noise to the reference (0.1 mm, 0.01°, 0.3 mm joints).
         workers: rendering processes (0: all cores).
     """
 
@@ -73,6 +76,7 @@ class SimConfig:
     cameras: tuple[str, ...] = ("mid", "left", "right")
     image_format: str = "jpeg"
     jpeg_quality: int = 92
+    mocap_noise: bool = False
     workers: int = 0
 
     def validate(self) -> None:
@@ -197,12 +201,13 @@ def _write_reference_and_truth(ep: Episode, out: Path) -> None:
     Xi = X.inverse()
     Rc = R @ Xi.R
     pc = p + np.einsum("tij,j->ti", R, Xi.t)
-    Rc = Rc @ so3_exp(rng.normal(0, MOCAP_ROT_NOISE, (len(t_ref), 3)))
-    pc = pc + rng.normal(0, MOCAP_POS_NOISE, pc.shape)
+    noise = 1.0 if cfg.mocap_noise else 0.0
+    Rc = Rc @ so3_exp(rng.normal(0, noise * MOCAP_ROT_NOISE, (len(t_ref), 3)))
+    pc = pc + rng.normal(0, noise * MOCAP_POS_NOISE, pc.shape)
     write_tum(ref / "head_cluster.tum", PoseTrajectory(ep.ns(t_ref), Rc, pc))
     states = ep.wearer.hands(t_ref)
     hands = {side: HandTrack(ep.ns(t_ref), np.ones(len(t_ref), bool),
-                             h.joints + rng.normal(0, MOCAP_JOINT_NOISE, h.joints.shape))
+                             h.joints + rng.normal(0, noise * MOCAP_JOINT_NOISE, h.joints.shape))
              for side, h in states.items()}
     write_hands_csv(ref / "hands.csv", hands, with_confidence=False)
     # Truth at every rig frame.
@@ -237,7 +242,7 @@ def simulate_episode(cfg: SimConfig, out: Path, progress: Progress | None = None
     from megovista_core.recording.writer import RecordingWriter
 
     t_start = time.perf_counter()
-    progress = progress or (lambda f, m="": None)
+    progress = progress or silent
     ep = Episode(cfg)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

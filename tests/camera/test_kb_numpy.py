@@ -22,7 +22,7 @@ def _pixels(cam: KannalaBrandt, rng: np.random.Generator, stride: int = 9) -> np
     grid = np.stack([u, v], -1).reshape(-1, 2)
     grid = grid + rng.uniform(-0.5, 0.5, grid.shape)
     W, H = cam.width - 0.5, cam.height - 0.5
-    t = np.linspace(-0.5, 1.0, 64)
+    t = np.linspace(0.0, 1.0, 64)
     border = np.concatenate([
         np.stack([t * 0 - 0.5, -0.5 + t * (H + 0.5)], -1), np.stack([t * 0 + W, -0.5 + t * (H + 0.5)], -1),
         np.stack([-0.5 + t * (W + 0.5), t * 0 - 0.5], -1), np.stack([-0.5 + t * (W + 0.5), t * 0 + H], -1),
@@ -155,6 +155,22 @@ def test_theta_from_radius_regressions(k) -> None:
     assert valid.all()
     assert np.abs(cam.radius(t2) - cam.radius(theta)).max() < 1e-13
     assert np.abs(t2 - theta)[:-200].max() < 1e-12
+
+
+@pytest.mark.parametrize("seed", [5, 13])
+def test_theta_from_radius_is_batch_independent(seed: int) -> None:
+    """Converged elements stay put while others in the batch still iterate.
+
+    These batches made the unfrozen loop bisect converged elements away (residual 1e-11).
+    """
+    cam = KannalaBrandt(500, 500, 256.0, 256.0, 250.0, 250.0,
+                        [-0.00462139, 0.01979917, 0.00202932, -0.00047683])
+    theta = np.random.default_rng(seed).uniform(0.0, cam.theta_max, 5000)
+    r = cam.radius(theta)
+    batch, _ = cam.theta_from_radius(r)
+    assert np.abs(cam.radius(batch) - r).max() < 1e-13
+    single = np.array([cam.theta_from_radius(np.array([x]))[0][0] for x in r[::100]])
+    np.testing.assert_allclose(batch[::100], single, atol=1e-14)
 
 
 def test_image_centre(fisheye) -> None:

@@ -1,0 +1,20 @@
+"""Shared fixtures: tiny simulated episodes (seconds long, a few hundred pixels)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from megovista_core.sim.episode import SimConfig, simulate_episode
+
+TINY = SimConfig(seed=5, day=1, seconds=1.0, fps=30.0, width=160, height=160, bystanders=1,
+                 workers=1)
+
+
+@pytest.fixture(scope="session")
+def tiny_episode(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 1 s, 30 fps, 160×160 three-camera episode with one bystander."""
+    out = tmp_path_factory.mktemp("tiny_episode")
+    simulate_episode(TINY, out)
+    return out
