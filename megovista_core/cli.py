@@ -40,6 +40,22 @@ def cmd_validate(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_process(a: argparse.Namespace) -> int:
+    from megovista_core.pipeline import STAGE_ORDER, publish_labels, run_local, stages
+
+    out = Path(a.out)
+    wanted = a.stages or [n for n in STAGE_ORDER if n in stages()]
+    user = {"detections": a.detections, "mano_dir": a.mano_dir, "stereo_onnx": a.stereo_onnx}
+    runs = run_local(Path(a.recording), out / "work", wanted, {},
+                     {k: Path(v) for k, v in user.items() if v}, progress_factory=progress_printer)
+    manifest = publish_labels(runs, out)
+    for name, r in runs.items():
+        state = "reused" if r.skipped else f"{r.manifest['wall_time_s']:.1f} s"
+        print(f"{name:>8}: {state}  ({r.folder})")
+    print(f"labels in {out} ({manifest.name} written)")
+    return 0
+
+
 def cmd_handeye(a: argparse.Namespace) -> int:
     from megovista_core.eval.handeye import handeye_from_folders
 
@@ -87,6 +103,15 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("recording")
     v.set_defaults(func=cmd_validate)
 
+    pr = sub.add_parser("process", help="run the pipeline in-process (embedded mode)")
+    pr.add_argument("recording")
+    pr.add_argument("out")
+    pr.add_argument("--detections", help="external detections (DESIGN 4.2, JSON Lines)")
+    pr.add_argument("--mano-dir", help="folder with the official MANO_RIGHT.pkl / MANO_LEFT.pkl")
+    pr.add_argument("--stereo-onnx", help="a FoundationStereo ONNX export")
+    pr.add_argument("--stages", nargs="+", help="stages to run (dependencies are added)")
+    pr.set_defaults(func=cmd_process)
+
     h = sub.add_parser("handeye", help="solve cluster_from_rig from a calibration capture")
     h.add_argument("labels")
     h.add_argument("reference")
@@ -114,11 +139,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except InputError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {_where(e)}{e}", file=sys.stderr)
         return 2
     except MegovistaError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {_where(e)}{e}", file=sys.stderr)
         return 1
+
+
+def _where(e: Exception) -> str:
+    stage = getattr(e, "stage", None)
+    return f"[stage {stage}] " if stage else ""
 
 
 if __name__ == "__main__":  # pragma: no cover
