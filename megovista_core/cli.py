@@ -74,6 +74,15 @@ def cmd_eval(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_import(a: argparse.Namespace) -> int:
+    """``megovista import FORMAT SRC OUT``: a foreign dataset into a recording (+ reference)."""
+    from megovista_core.importers.cli_options import run_import
+
+    report = run_import(a.format, Path(a.src), Path(a.out), a)
+    print(json.dumps(report.to_dict(), indent=2) if a.json else report.text())
+    return 0
+
+
 def cmd_demo(a: argparse.Namespace) -> int:
     from megovista_core.demo import run_demo
 
@@ -126,11 +135,33 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true")
     e.set_defaults(func=cmd_eval)
 
+    im = sub.add_parser("import", help="import EuRoC/ASL, TUM-VI, KITTI or Aria data as a recording")
+    im.add_argument("format", choices=["euroc", "asl", "tumvi", "kitti", "aria"])
+    im.add_argument("src", help="dataset folder (ASL, KITTI sequence) or Aria .vrs file")
+    im.add_argument("out", help="the recording (.mcap) to write")
+    im.add_argument("--reference", help="also write a reference folder (DESIGN 4.3) here")
+    im.add_argument("--calibration", help="Kalibr camchain(-imucam).yaml (euroc/tumvi)")
+    im.add_argument("--imu-calibration", help="Kalibr imu.yaml (euroc/tumvi)")
+    im.add_argument("--ground-truth", help="ground-truth pose CSV (euroc/tumvi; default: searched)")
+    im.add_argument("--fps", type=float, default=10.0, help="KITTI frame rate without times.txt")
+    im.add_argument("--cameras", help="euroc/tumvi: names of cam0,cam1,... (default mid,left); "
+                    "aria: mid=LABEL,left=LABEL,right=LABEL")
+    im.add_argument("--imu", help="Aria IMU label (default: the highest-rate IMU)")
+    im.add_argument("--detections", help="Aria: where to write the on-device hand tracking")
+    im.add_argument("--no-detections", action="store_true", help="Aria: skip the hand tracking")
+    im.add_argument("--image-format", choices=["png", "jpeg"], default="png")
+    im.add_argument("--max-frames", type=int, help="write at most this many rig frames")
+    im.add_argument("--size", type=_size, help="WxH of every imported camera (default: the source's)")
+    im.add_argument("--json", action="store_true", help="print the report as JSON")
+    im.set_defaults(func=cmd_import)
+
     d = sub.add_parser("demo", help="the main job on the embedded default (no servers)")
     d.add_argument("out", nargs="?", default="demo")
     d.add_argument("--seconds", type=float, default=4.0)
     d.add_argument("--size", type=_size, default=(400, 400))
     d.set_defaults(func=cmd_demo)
+    from services.cli import add_service_commands
+    add_service_commands(sub)
     return p
 
 

@@ -10,6 +10,7 @@ MANO-compatible skeleton (joints only, see :mod:`megovista_core.hands.skeleton`)
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -83,6 +84,7 @@ class HandLayer(nn.Module):
 
     @property
     def is_official(self) -> bool:
+        """True only for the official MANO model (with a mesh)."""
         return False
 
     def rest_joints(self, betas: Tensor | None = None) -> Tensor:
@@ -160,5 +162,26 @@ def builtin_hand_layer(side: str) -> HandLayer:
     return HandLayer(side, rest_hand(side), dirs, SOURCE_BUILTIN)
 
 
+def hand_layer(side: str, mano_dir: str | Path | None = None, **mano_options: object) -> HandLayer:
+    """The house's hand model for one side: official MANO when a folder is given, else built-in.
+
+    Args:
+        side: ``left`` or ``right``.
+        mano_dir: a folder with ``MANO_RIGHT.pkl`` / ``MANO_LEFT.pkl`` (the user's), or None
+            for the built-in MANO-compatible skeleton (joints only, *not* official MANO).
+        **mano_options: passed to :func:`megovista_core.hands.mano_official.load_mano_layer`
+            (``num_pca_comps``, ``flat_hand_mean``, ``fix_left_shapedirs``).
+
+    Returns:
+        A :class:`HandLayer` (a :class:`~megovista_core.hands.mano_official.ManoLayer` with
+        vertices for official MANO). ``layer.source`` states which model it is.
+    """
+    if mano_dir is None:
+        return builtin_hand_layer(side)
+    from megovista_core.hands.mano_official import load_mano_layer
+
+    return load_mano_layer(mano_dir, side, **mano_options)  # type: ignore[arg-type]
+
+
 __all__ = ["HandLayer", "HandOutput", "MANO21_FROM_OPENPOSE", "NUM_BETAS", "SOURCE_BUILTIN",
-           "axis_angle_to_matrix", "builtin_hand_layer"]
+           "axis_angle_to_matrix", "builtin_hand_layer", "hand_layer"]

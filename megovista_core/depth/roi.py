@@ -1,0 +1,206 @@
+"""Region-of-interest depth: metric range on the MID fisheye pixels of given boxes (hands).
+
+Per box and per pair that sees it, only a window of the cached rectified planes is sampled:
+the rows and columns the box maps to, plus the disparity margin. The partner's window is
+shifted by the smallest disparity of the range searched, so the matcher searches a narrow
+band (``[d_lo, d_lo + n)``) at the cost of ``n`` extra columns only. The disparities are read
+back on the box's MID pixels (:mod:`~megovista_core.depth.fusion`), the two pairs fused, and
+a robust range taken at the box's point (the wrist; :mod:`~megovista_core.depth.point`).
+
+Degenerate input gives a flagged, empty result, never an exception: a box outside the image
+or outside every pair's common view, a black or saturated image, nothing confident.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from megovista_core.depth.config import DepthRig
+from megovista_core.depth.fusion import disparity_to_range, fuse_pairs, image_defect, sample_disparity
+from megovista_core.depth.point import NONE, PointRange, point_range
+from megovista_core.depth.rectify import RectifiedPair
+
+F32 = np.float32
+
+OK = "ok"
+OUTSIDE_IMAGE = "outside_image"
+OUTSIDE_COMMON_VIEW = "outside_common_view"
+NO_VALID_DEPTH = "no_valid_depth"
+MAX_DISPARITIES = 256
+
+
+@dataclass(frozen=True)
+class RoiRequest:
+    """One region to measure.
+
+    Attributes:
+        bbox: ``(u0, v0, u1, v1)`` MID fisheye pixels (inclusive corners, as detectors give).
+        point: ``(u, v)`` MID pixel at which a robust range is wanted (the wrist), or None.
+        key: the caller's tag (a track id), returned untouched.
+    """
+
+    bbox: tuple[float, float, float, float]
+    point: tuple[float, float] | None = None
+    key: Any = None
+
+
+@dataclass
+class RoiDepth:
+    """Depth of one region on the MID fisheye grid.
+
+    Attributes:
+        request: what was asked.
+        status: ``ok``, ``outside_image``, ``outside_common_view``, ``black``, ``saturated``
+            or ``no_valid_depth`` (the last four with empty maps / NaN point).
+        origin: ``(u0, v0)`` MID pixel of the maps' top-left element.
+        range: (h, w) float32 metres from MID's centre along each pixel's ray, NaN holes.
+        confidence: (h, w) float32 in [0, 1].
+        valid_fraction: share of the window's pixels with a confident range.
+        point: the robust range at ``request.point`` (``NONE`` when not asked or not found).
+        pairs: the side cameras whose pair contributed.
+    """
+
+    request: RoiRequest
+    status: str
+    origin: tuple[int, int] = (0, 0)
+    range: NDArray[np.float32] = field(default_factory=lambda: np.zeros((0, 0), F32))
+    confidence: NDArray[np.float32] = field(default_factory=lambda: np.zeros((0, 0), F32))
+    valid_fraction: float = 0.0
+    point: PointRange = NONE
+    pairs: tuple[str, ...] = ()
+
+
+@dataclass
+class _PairPlan:
+    pair: RectifiedPair
+    xy: NDArray[np.float32]      # (h, w, 2) rectified coordinates of the MID window pixels
+    inside: NDArray[np.bool_]
+    ray_z: NDArray[np.float32]
+    window: tuple[int, int, int, int]
+    d_lo: int
+    n_disp: int
+
+
+def _mid_window(bbox: Sequence[float], margin: int, width: int, height: int) -> tuple[int, int, int, int] | None:
+    u0 = max(int(math.floor(min(bbox[0], bbox[2]))) - margin, 0)
+    v0 = max(int(math.floor(min(bbox[1], bbox[3]))) - margin, 0)
+    u1 = min(int(math.ceil(max(bbox[0], bbox[2]))) + margin + 1, width)
+    v1 = min(int(math.ceil(max(bbox[1], bbox[3]))) + margin + 1, height)
+    if not all(math.isfinite(float(b)) for b in bbox) or u0 >= u1 or v0 >= v1:
+        return None
+    return u0, v0, u1, v1
+
+
+def _plan(rig: DepthRig, partner: str, win: tuple[int, int, int, int]) -> _PairPlan | None:
+    """Choose the focal scale, the rectified window and the disparity band of one pair."""
+    p = rig.params.roi
+    u0, v0, u1, v1 = win
+    plan = None
+    pad = rig.params.sgbm.block_size + 2
+    for scale in p.focal_scales:
+        pair = rig.rectification(scale).pairs[partner]
+        grid = pair.mid_grid
+        inside = grid.inside[v0:v1, u0:u1]
+        if inside.mean() < p.min_common_frac:
+            return None
+        xy = grid.xy[v0:v1, u0:u1]
+        rz = grid.ray_z[v0:v1, u0:u1]
+        pts = xy[inside]
+        x0 = int(math.floor(pts[:, 0].min())) - pad
+        x1 = int(math.ceil(pts[:, 0].max())) + pad + 1
+        y0 = int(math.floor(pts[:, 1].min())) - pad
+        y1 = int(math.ceil(pts[:, 1].max())) + pad + 1
+        z = rz[inside]
+        d_lo = int(math.floor(pair.fb / (p.range_max_m * float(z.max()))))
+        d_hi = pair.fb / (p.range_min_m * float(z.min()))
+        n = int(min(MAX_DISPARITIES, math.ceil((d_hi - d_lo + 1) / 16.0) * 16))
+        plan = _PairPlan(pair, xy, inside, rz, (x0, y0, x1, y1), d_lo, n)
+        area = (x1 - x0) * (y1 - y0)
+        if (area <= p.max_density * inside.sum()
+                and (x1 - x0 + sum(rig.matcher.margins(n))) * (y1 - y0) <= p.max_window_px):
+            break
+    return plan
+
+
+def _pair_depth(rig: DepthRig, images: Mapping[str, NDArray], plan: _PairPlan
+                ) -> tuple[NDArray[np.float32], NDArray[np.float32], str | None]:
+    """Range and confidence of one pair on the MID window (NaN / 0 where none)."""
+    pair = plan.pair
+    x0, y0, x1, y1 = plan.window
+    n, d_lo = plan.n_disp, plan.d_lo
+    ml, mr = rig.matcher.margins(n)
+    ref = pair.rectify_window(images["mid"], "ref", (x0 - ml, y0, x1 + mr, y1))
+    part = pair.rectify_window(images[pair.partner], "partner", (x0 - ml - d_lo, y0, x1 + mr - d_lo, y1))
+    defect = image_defect(part[:, ml:ml + x1 - x0])
+    if defect is not None:
+        empty = np.full(plan.inside.shape, np.nan, F32)
+        return empty, np.zeros_like(empty), defect
+    res = rig.matcher.match(ref, part, 0, n)
+    disp = res.disparity[:, ml:ml + x1 - x0] + F32(d_lo)
+    conf = res.confidence[:, ml:ml + x1 - x0]
+    local = plan.xy - np.array([x0, y0], F32)
+    d, c = sample_disparity(disp, conf, local, rig.params.fusion.edge_disparity_px)
+    d[~plan.inside] = np.nan
+    c[~plan.inside] = 0.0
+    return disparity_to_range(d, pair.fb, plan.ray_z), c, None
+
+
+def roi_depth(images: Mapping[str, NDArray], requests: Sequence[RoiRequest], rig: DepthRig) -> list[RoiDepth]:
+    """Metric depth around boxes in one rig frame.
+
+    Args:
+        images: camera name -> (H, W, 3) uint8 BGR fisheye image of one rig frame (``mid``
+            and the side cameras of ``rig``).
+        requests: the boxes (MID fisheye pixels), each with an optional point.
+        rig: the rig's depth state (rectifications, matcher, parameters).
+
+    Returns:
+        One :class:`RoiDepth` per request, in order; degenerate requests come back flagged
+        and empty.
+    """
+    mid = rig.calibration.mid.model
+    out: list[RoiDepth] = []
+    for req in requests:
+        win = _mid_window(req.bbox, rig.params.roi.margin_px, mid.width, mid.height)
+        if win is None:
+            out.append(RoiDepth(req, OUTSIDE_IMAGE))
+            continue
+        u0, v0, u1, v1 = win
+        plans = [pl for pl in (_plan(rig, s, win) for s in rig.partners) if pl is not None]
+        if rig.params.roi.pairs == "best" and len(plans) > 1:
+            plans = [max(plans, key=lambda pl: float(pl.inside.mean()))]
+        if not plans:
+            out.append(RoiDepth(req, OUTSIDE_COMMON_VIEW, (u0, v0)))
+            continue
+        defect = image_defect(images["mid"][v0:v1, u0:u1])
+        if defect is not None:
+            out.append(RoiDepth(req, defect, (u0, v0)))
+            continue
+        ranges, confs, used, defects = [], [], [], []
+        for pl in plans:
+            r, c, bad = _pair_depth(rig, images, pl)
+            if bad is not None:
+                defects.append(bad)
+                continue
+            ranges.append(r)
+            confs.append(c)
+            used.append(pl.pair.partner)
+        if not ranges:
+            out.append(RoiDepth(req, defects[0], (u0, v0)))
+            continue
+        rng, conf = fuse_pairs(ranges, confs, rig.params.fusion)
+        valid = float(np.isfinite(rng).mean())
+        pt = NONE
+        if req.point is not None and all(math.isfinite(float(x)) for x in req.point):
+            pp = rig.params.point
+            diag = math.hypot(req.bbox[2] - req.bbox[0], req.bbox[3] - req.bbox[1])
+            radius = min(max(pp.radius_frac * diag, pp.radius_min_px), pp.radius_max_px)
+            pt = point_range(rng, conf, (u0, v0), (float(req.point[0]), float(req.point[1])), radius, pp)
+        status = OK if valid > 0 else NO_VALID_DEPTH
+        out.append(RoiDepth(req, status, (u0, v0), rng, conf, valid, pt, tuple(used)))
+    return out

@@ -1,0 +1,178 @@
+"""Differentiable helpers of the objective (torch): rotation logs, anatomical angles, the
+output-space angles of the finger joints, and robust residual scaling.
+
+Everything here is batch-agnostic over leading dimensions and safe to differentiate at the
+points the optimiser visits (zero rotations, straight fingers, zero residuals).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from megovista_core.hands.anatomy import joint_axes
+from megovista_core.hands.mano_layer import axis_angle_to_matrix
+
+# Output-space finger chains in OpenPose order (DESIGN 4.5): (wrist, MCP, PIP, DIP, tip).
+FINGER_CHAINS = np.array([[0, 5, 6, 7, 8], [0, 9, 10, 11, 12], [0, 13, 14, 15, 16],
+                          [0, 17, 18, 19, 20]])
+THUMB_CHAIN = np.array([0, 1, 2, 3, 4])
+# The thumb curls across the palm: its flexion direction in the canonical hand frame
+# (as :func:`megovista_core.hands.anatomy.joint_axes`).
+THUMB_NORMAL_CANONICAL = np.array([0.0, -0.55, -0.85]) / np.linalg.norm([0.0, -0.55, -0.85])
+
+
+def vee_log(R: Tensor) -> Tensor:
+    """Rotation vector of rotations away from π (consecutive frames, small corrections).
+
+    Args:
+        R: (..., 3, 3) rotations with angle < π.
+
+    Returns:
+        (..., 3) axis-angle, radians; smooth through the identity.
+    """
+    v = 0.5 * torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                           R[..., 1, 0] - R[..., 0, 1]], -1)  # sin θ · axis
+    c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
+    s2 = (v * v).sum(-1)
+    small = s2 < 1e-10
+    s = torch.sqrt(torch.where(small, torch.ones_like(s2), s2))
+    theta = torch.atan2(s, c)
+    factor = torch.where(small, 1.0 + s2 / 6.0, theta / s)
+    return v * factor[..., None]
+
+
+def relative_rotvec(orient_a: Tensor, orient_b: Tensor) -> Tensor:
+    """``log(R_aᵀ R_b)`` of two axis-angle orientations (the body-frame step a -> b).
+
+    Args:
+        orient_a, orient_b: (..., 3) axis-angle, radians.
+
+    Returns:
+        (..., 3) radians.
+    """
+    Ra = axis_angle_to_matrix(orient_a)
+    Rb = axis_angle_to_matrix(orient_b)
+    return vee_log(Ra.transpose(-1, -2) @ Rb)
+
+
+def anatomy_axes(side: str, dtype: torch.dtype = torch.float64) -> Tensor:
+    """(15, 3, 3) flexion/abduction/twist axes per MANO finger joint (rows), canonical frame."""
+    return torch.as_tensor(joint_axes(side), dtype=dtype)
+
+
+def pose_to_anatomical(hand_pose: Tensor, axes: Tensor) -> Tensor:
+    """Torch twin of :func:`megovista_core.hands.anatomy.pose_to_anatomical`.
+
+    Args:
+        hand_pose: (..., 45) axis-angle, MANO order.
+        axes: (15, 3, 3) from :func:`anatomy_axes` (or (..., 15, 3, 3) per element).
+
+    Returns:
+        (..., 15, 3) radians (flexion, abduction, twist): the axis-angle projected on the axes.
+    """
+    aa = hand_pose.reshape(hand_pose.shape[:-1] + (15, 3))
+    return torch.einsum("...kji,...ki->...kj", axes.to(aa.dtype), aa)
+
+
+def _unit(v: Tensor, eps: float = 1e-12) -> Tensor:
+    return v / torch.sqrt((v * v).sum(-1, keepdim=True) + eps)
+
+
+def palm_frame(joints: Tensor, side: str) -> Tensor:
+    """The hand's canonical axes in the output frame, from its output joints.
+
+    Args:
+        joints: (..., 21, 3) output joints, OpenPose order.
+        side: ``left`` or ``right``.
+
+    Returns:
+        (..., 3, 3) columns: x along the middle metacarpal (against it for the left hand, whose
+        fingers point along canonical −x), z = −(palm normal) (the back of the hand, canonical
+        +z), y = z × x; close to ``R_global`` for a flat hand.
+    """
+    w = joints[..., 0, :]
+    x = _unit(joints[..., 9, :] - w)
+    n = torch.cross(joints[..., 5, :] - w, joints[..., 17, :] - w, dim=-1)
+    if side == "left":  # the mirrored hand: fingers along canonical -x
+        n = -n
+        x = -x
+    z = -n
+    z = _unit(z - x * (z * x).sum(-1, keepdim=True))
+    y = torch.cross(z, x, dim=-1)
+    return torch.stack([x, y, z], -1)
+
+
+def bend_angles(joints: Tensor, side: str) -> tuple[Tensor, Tensor]:
+    """Flexion and sideways angles at the finger joints, measured between output bones.
+
+    A finger's flexion axis is taken at its MCP as ``f = unit(b̂_meta × palm)`` (the metacarpal
+    crossed with the direction towards the palm; across the palm for the thumb) and, at the
+    distal joints, as that axis made perpendicular to the proximal bone (MCP flexion keeps it,
+    abduction turns it within the palm plane). With ``e1 = b̂_in`` and ``e2 = f × e1`` (towards
+    the palm), flexion is ``atan2(b_out·e2, b_out·e1)`` — positive curls towards the palm,
+    negative is hyperextension — and the sideways angle ``atan2(b_out·f, |b_out ⊥ f|)``.
+
+    Args:
+        joints: (..., 21, 3) output joints, OpenPose order.
+        side: ``left`` or ``right``.
+
+    Returns:
+        (flexion, lateral): (..., 14) radians each: per finger index, middle, ring, little
+        the (MCP, PIP, DIP) joints, then the thumb's MCP and IP (its CMC is left to the
+        parameter-space barrier); :data:`BEND_KIND` gives the kind of each entry.
+    """
+    F = palm_frame(joints, side)  # (..., 3, 3)
+    palm_dir = -F[..., :, 2]  # towards the palm
+    thumb_dir = F @ torch.as_tensor(THUMB_NORMAL_CANONICAL, dtype=joints.dtype)
+    flex, lat = [], []
+    for chain, towards, first in ((c, palm_dir, 0) for c in FINGER_CHAINS):
+        _chain_angles(joints[..., chain, :], towards, first, (0, 1, 2), flex, lat)
+    _chain_angles(joints[..., THUMB_CHAIN, :], thumb_dir, 1, (1, 2), flex, lat)
+    return torch.stack(flex, -1), torch.stack(lat, -1)
+
+
+# Kind of each entry of :func:`bend_angles`: "mcp" (a finger MCP), "hinge" (PIP, DIP, thumb
+# MCP and IP).
+BEND_KIND = ["mcp", "hinge", "hinge"] * 4 + ["hinge", "hinge"]
+
+
+def _chain_angles(p: Tensor, towards: Tensor, first: int, joints_at: tuple[int, ...],
+                  flex: list[Tensor], lat: list[Tensor]) -> None:
+    """Append the angles between bones k and k+1 of one chain (``p``: (..., 5, 3)) for k in
+    ``joints_at``; the flexion axis comes from bone ``first``."""
+    bones = p[..., 1:, :] - p[..., :-1, :]
+    f0 = _unit(torch.cross(_unit(bones[..., first, :]), towards, dim=-1))
+    for k in joints_at:
+        e1 = _unit(bones[..., k, :])
+        f = _unit(f0 - e1 * (f0 * e1).sum(-1, keepdim=True))
+        e2 = torch.cross(f, e1, dim=-1)
+        b = bones[..., k + 1, :]
+        x = (b * e1).sum(-1)
+        y = (b * e2).sum(-1)
+        z = (b * f).sum(-1)
+        flex.append(torch.atan2(y, x))
+        lat.append(torch.atan2(z, torch.sqrt(x * x + y * y + 1e-18)))
+
+
+def huber_scale(norm: Tensor, delta: float) -> Tensor:
+    """Factor turning a residual of size ``norm`` into a Huber residual.
+
+    ``r · huber_scale(‖r‖, δ)`` has squared norm ``ρ(‖r‖)``: ``‖r‖²`` up to δ and
+    ``2δ‖r‖ − δ²`` beyond (C¹), so sums of squares of scaled residuals are Huber costs.
+
+    Args:
+        norm: (...) non-negative residual norms.
+        delta: the threshold (> 0).
+
+    Returns:
+        (...) factors in (0, 1].
+    """
+    n = torch.clamp(norm, min=delta)
+    return torch.where(norm <= delta, torch.ones_like(norm), torch.sqrt(2.0 * delta * n - delta * delta) / n)
+
+
+def safe_norm(v: Tensor, eps: float = 1e-24) -> Tensor:
+    """Euclidean norm over the last axis, with a finite gradient at zero."""
+    return torch.sqrt((v * v).sum(-1) + eps)

@@ -1,0 +1,52 @@
+"""The FastAPI application: built from a service context, never at import time."""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.responses import HTMLResponse, JSONResponse
+
+from megovista_core import __version__
+from megovista_core.errors import InputError, TransientError
+from services.api.dashboard import DASHBOARD_HTML
+from services.api.routes import episodes, health, labels, qc
+from services.context import ServiceContext
+from services.metrics import make_registry
+from services.orchestrator import Conflict
+
+log = logging.getLogger(__name__)
+
+
+def _error_body(e: InputError) -> dict:
+    return {"detail": {"message": e.message, "topic": e.topic, "field": e.field, "rule": e.rule,
+                       "text": str(e)}}
+
+
+def create_app(ctx: ServiceContext) -> FastAPI:
+    """The API over ``ctx`` (OpenAPI at ``/openapi.json``, docs at ``/docs``)."""
+    app = FastAPI(title="MEgoVista", version=__version__,
+                  description="Upload head-mounted recordings; get QC-gated head and hand labels.")
+    app.state.ctx = ctx
+    app.state.metrics = make_registry(ctx)
+
+    @app.exception_handler(Conflict)
+    async def _conflict(_r: Request, e: Conflict) -> JSONResponse:
+        return JSONResponse(_error_body(e), status_code=409)
+
+    @app.exception_handler(InputError)
+    async def _input(_r: Request, e: InputError) -> JSONResponse:
+        return JSONResponse(_error_body(e), status_code=422)
+
+    @app.exception_handler(TransientError)
+    async def _transient(_r: Request, e: TransientError) -> JSONResponse:
+        return JSONResponse({"detail": {"message": str(e)}}, status_code=503, headers={"Retry-After": "5"})
+
+    for r in (episodes.router, labels.router, qc.router, health.router):
+        app.include_router(r)
+
+    @app.get("/dashboard", response_class=HTMLResponse, include_in_schema=False)
+    def dashboard() -> str:
+        return DASHBOARD_HTML
+
+    return app

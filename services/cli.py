@@ -1,0 +1,183 @@
+"""Service subcommands of ``megovista``: ``serve [--embedded]``, ``worker [-Q QUEUES]``, ``beat``,
+``db upgrade``, ``apikey create``.
+
+Fleet processes read their settings from ``MEGOVISTA_*`` variables
+(:meth:`services.settings.ServiceSettings.from_env`); ``--embedded`` builds them from one data
+folder (``--data``, default ``./megovista-data``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import tempfile
+from pathlib import Path
+
+from services.settings import ServiceSettings
+
+DEFAULT_DATA = "megovista-data"
+
+
+def _settings(a: argparse.Namespace) -> ServiceSettings:
+    over = {}
+    if getattr(a, "workers", None):
+        over["embedded_workers"] = a.workers
+    if getattr(a, "embedded", False):
+        env = ServiceSettings.from_env()
+        keep = {k: getattr(env, k) for k in ("stages", "graph", "allow_ungated_publish", "lease_ttl_s",
+                                             "heartbeat_s", "reconcile_interval_s", "validate_decode")}
+        return ServiceSettings.embedded(Path(a.data), **{**keep, **over})
+    return ServiceSettings.from_env(**over)
+
+
+def _logging(level: str = "INFO") -> None:
+    logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+def cmd_serve(a: argparse.Namespace) -> int:
+    import uvicorn
+
+    from services.api import create_app
+
+    _logging(a.log_level)
+    settings = _settings(a)
+    if a.embedded:
+        from services.embedded import start_embedded
+
+        ctx, rec = start_embedded(settings)
+    else:
+        from services.context import build_context
+
+        ctx, rec = build_context(settings), None
+    print(json.dumps({"listening": f"http://{a.host}:{a.port}", "embedded": bool(a.embedded),
+                      "plan": list(ctx.plan.stages), "publication_rule": ctx.plan.publication_rule,
+                      "database": ctx.db.engine.url.render_as_string(hide_password=True),
+                      "store": ctx.store.url}), flush=True)
+    try:
+        uvicorn.run(create_app(ctx), host=a.host, port=a.port, log_level=a.log_level.lower(),
+                    timeout_graceful_shutdown=5)
+    finally:
+        if rec is not None:
+            rec.stop()
+        ctx.close()
+    return 0
+
+
+def cmd_worker(a: argparse.Namespace) -> int:
+    from services.context import build_context
+    from services.dispatch import CONTROL_QUEUE
+    from workers.celery_app import make_celery
+
+    _logging(a.log_level)
+    settings = ServiceSettings.from_env()
+    if settings.broker_url is None:
+        raise SystemExit("error: a worker needs MEGOVISTA_BROKER_URL (embedded mode runs workers in-process)")
+    ctx = build_context(settings)  # checks the plan, the store and the database settings
+    queues = a.queues or ",".join(list(ctx.plan.stages) + [CONTROL_QUEUE])
+    unknown = sorted(set(queues.split(",")) - set(ctx.plan.stages) - {CONTROL_QUEUE})
+    if unknown:
+        raise SystemExit(f"error: unknown queue(s) {', '.join(unknown)}; the plan has "
+                         f"{', '.join(ctx.plan.stages)} and {CONTROL_QUEUE}")
+    ctx.db.dispose()
+    app = make_celery(settings, ctx.plan)
+    argv = ["worker", "-Q", queues, "--concurrency", str(a.concurrency), "--loglevel", a.log_level,
+            "--prefetch-multiplier", "1", "--without-gossip", "--without-mingle"]
+    if a.hostname:
+        argv += ["--hostname", a.hostname]
+    if a.pool:
+        argv += ["--pool", a.pool]
+    app.worker_main(argv)
+    return 0
+
+
+def cmd_beat(a: argparse.Namespace) -> int:
+    from services.graph import load_graph, make_plan
+    from workers.celery_app import make_celery
+
+    _logging(a.log_level)
+    settings = ServiceSettings.from_env()
+    plan = make_plan(load_graph(settings.graph), settings.stages, settings.allow_ungated_publish)
+    app = make_celery(settings, plan)
+    schedule = a.schedule or str(Path(tempfile.gettempdir()) / f"megovista-beat-{os.getpid()}")
+    app.start(["beat", "--schedule", schedule, "--loglevel", a.log_level])
+    return 0
+
+
+def cmd_db_upgrade(a: argparse.Namespace) -> int:
+    from services import db
+
+    settings = _settings(a)
+    db.upgrade(settings.database_url, a.revision)
+    print(f"database at revision {a.revision}: "
+          f"{db.make_engine(settings.database_url).url.render_as_string(hide_password=True)}")
+    return 0
+
+
+def cmd_apikey_create(a: argparse.Namespace) -> int:
+    from services import db as dbmod
+    from services.auth import create_api_key
+
+    settings = _settings(a)
+    if a.embedded:
+        dbmod.upgrade(settings.database_url)
+    database = dbmod.Database(settings.database_url)
+    try:
+        key, row = create_api_key(database, a.project, a.scopes, a.name)
+    finally:
+        database.dispose()
+    if a.json:
+        print(json.dumps({"key": key, "id": row.id, "prefix": row.prefix, "project": row.project,
+                          "scopes": row.scopes.split(",")}))
+    else:
+        print(key)
+    return 0
+
+
+def add_service_commands(sub: argparse._SubParsersAction) -> None:
+    """Add ``serve``, ``worker``, ``beat``, ``db`` and ``apikey`` to the ``megovista`` parser."""
+
+    def embedded_flags(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--embedded", action="store_true",
+                       help="SQLite, the local-folder store and in-process workers under --data")
+        p.add_argument("--data", default=DEFAULT_DATA, help="embedded mode's data folder")
+
+    s = sub.add_parser("serve", help="run the REST API (--embedded: with in-process workers, no servers)")
+    embedded_flags(s)
+    s.add_argument("--host", default=os.environ.get("MEGOVISTA_API_HOST", "127.0.0.1"))
+    s.add_argument("--port", type=int, default=int(os.environ.get("MEGOVISTA_API_PORT", "8000")))
+    s.add_argument("--workers", type=int, default=0, help="in-process stage threads (embedded)")
+    s.add_argument("--log-level", default="info")
+    s.set_defaults(func=cmd_serve)
+
+    w = sub.add_parser("worker", help="run a Celery worker on some stage queues")
+    w.add_argument("-Q", "--queues", help="comma-separated queues (default: every stage and control)")
+    w.add_argument("-c", "--concurrency", type=int, default=1)
+    w.add_argument("-n", "--hostname", help="worker node name")
+    w.add_argument("--pool", help="Celery pool (default prefork)")
+    w.add_argument("--log-level", default="INFO")
+    w.set_defaults(func=cmd_worker)
+
+    b = sub.add_parser("beat", help="run the scheduler that sends the reconciler every interval")
+    b.add_argument("--schedule", help="beat's schedule file")
+    b.add_argument("--log-level", default="INFO")
+    b.set_defaults(func=cmd_beat)
+
+    d = sub.add_parser("db", help="database migrations")
+    dsub = d.add_subparsers(dest="db_command", required=True)
+    u = dsub.add_parser("upgrade", help="run the Alembic migrations")
+    embedded_flags(u)
+    u.add_argument("revision", nargs="?", default="head")
+    u.set_defaults(func=cmd_db_upgrade)
+
+    k = sub.add_parser("apikey", help="API keys")
+    ksub = k.add_subparsers(dest="apikey_command", required=True)
+    c = ksub.add_parser("create", help="create a key (printed once; only its hash is stored)")
+    embedded_flags(c)
+    c.add_argument("--project", required=True)
+    c.add_argument("--scopes", default="upload,read", help="comma-separated: upload, read, review, admin")
+    c.add_argument("--name", default="")
+    c.add_argument("--json", action="store_true")
+    c.set_defaults(func=cmd_apikey_create)

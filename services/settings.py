@@ -1,0 +1,157 @@
+"""Service settings: one typed, frozen dataclass built once per process and passed down.
+
+Production reads them from ``MEGOVISTA_*`` environment variables (:meth:`ServiceSettings.from_env`);
+embedded mode builds them from one data folder (:meth:`ServiceSettings.embedded`).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any, Mapping
+
+from megovista_core.errors import InputError
+
+ENV_PREFIX = "MEGOVISTA_"
+
+
+@dataclass(frozen=True)
+class ServiceSettings:
+    """Everything a service process needs to know.
+
+    Attributes:
+        database_url: SQLAlchemy URL (``postgresql+psycopg://...`` or ``sqlite:///path``).
+        store_url: ``s3://bucket[/prefix]`` or ``file:///folder`` (the local-folder store).
+        s3_endpoint_url: an S3-compatible server (MinIO, SeaweedFS); ``None`` for AWS.
+        s3_region: region name given to boto3.
+        s3_access_key, s3_secret_key: credentials; ``None`` uses boto3's default chain.
+        broker_url: Celery broker (``redis://host:6379/0``); ``None`` runs work in-process
+            (embedded mode).
+        redis_key_prefix: prefix of every broker key (isolates deployments sharing a Redis).
+        stages: the deployment's stage plan (dependencies are added); ``None`` runs every
+            registered stage.
+        graph: ``module:ATTR`` naming a ``{name: StageSpec}`` mapping to use instead of the
+            core registry (alternative graphs, plug-in stages).
+        allow_ungated_publish: allow a plan without ``qc`` while a ``qc`` stage is registered.
+        lease_ttl_s: a stage run's lease lasts this long without a heartbeat.
+        heartbeat_s: period of the running task's heartbeat (lease renewal, progress, cancel).
+        reconcile_interval_s: period of the reconciler (beat).
+        resend_after_s: a queued run not started after this long is re-sent.
+        visibility_timeout_s: Redis visibility timeout; must exceed the longest stage.
+        max_attempts: a stage run is failed after this many starts (worker losses, retries).
+        retry_backoff_s: first transient-retry delay; doubles per attempt, capped at 10 minutes.
+        work_dir: worker scratch space and the recording cache.
+        cache_max_bytes: the recording cache is pruned (least recently used first) above this.
+        max_part_bytes: largest upload part accepted.
+        max_upload_bytes: largest recording accepted.
+        validate_decode: how much of a recording ``commit`` decodes (``sample`` or ``all``).
+        embedded_workers: in-process worker threads (embedded mode).
+        webhook_timeout_s: timeout of one webhook call.
+        api_host, api_port: where ``megovista serve`` listens.
+    """
+
+    database_url: str = "sqlite:///megovista.db"
+    store_url: str = "file://./megovista-store"
+    s3_endpoint_url: str | None = None
+    s3_region: str = "us-east-1"
+    s3_access_key: str | None = None
+    s3_secret_key: str | None = None
+    broker_url: str | None = None
+    redis_key_prefix: str = "megovista:"
+    stages: tuple[str, ...] | None = None
+    graph: str | None = None
+    allow_ungated_publish: bool = False
+    lease_ttl_s: float = 120.0
+    heartbeat_s: float = 15.0
+    reconcile_interval_s: float = 30.0
+    resend_after_s: float = 1800.0
+    visibility_timeout_s: int = 6 * 3600
+    max_attempts: int = 5
+    retry_backoff_s: float = 10.0
+    work_dir: Path = field(default_factory=lambda: Path(tempfile.gettempdir()) / "megovista-work")
+    cache_max_bytes: int = 50 * 1024 ** 3
+    max_part_bytes: int = 256 * 1024 * 1024
+    max_upload_bytes: int = 200 * 1024 ** 3
+    validate_decode: str = "sample"
+    embedded_workers: int = 1
+    webhook_timeout_s: float = 10.0
+    api_host: str = "127.0.0.1"
+    api_port: int = 8000
+
+    def __post_init__(self) -> None:
+        if self.heartbeat_s <= 0 or self.lease_ttl_s <= self.heartbeat_s:
+            raise InputError("the lease must outlive several heartbeats", field="lease_ttl_s",
+                             rule="lease_ttl_s > heartbeat_s > 0")
+        if self.validate_decode not in ("sample", "all"):
+            raise InputError("validate_decode must be sample or all", field="validate_decode")
+        if self.max_attempts < 1:
+            raise InputError("max_attempts must be >= 1", field="max_attempts")
+
+    @property
+    def embedded_mode(self) -> bool:
+        """True when work runs in-process (no broker)."""
+        return self.broker_url is None
+
+    @classmethod
+    def from_env(cls, environ: Mapping[str, str] | None = None, **overrides: Any) -> "ServiceSettings":
+        """Settings from ``MEGOVISTA_<FIELD>`` variables (upper case), then ``overrides``.
+
+        ``MEGOVISTA_STAGES`` is a comma-separated list; booleans read ``1/true/yes``.
+        """
+        env = os.environ if environ is None else environ
+        values: dict[str, Any] = {}
+        for f in fields(cls):
+            raw = env.get(ENV_PREFIX + f.name.upper())
+            if raw is None or raw == "":
+                continue
+            values[f.name] = _parse(f.name, raw, cls.__dataclass_fields__[f.name].default)
+        values.update(overrides)
+        return cls(**values)
+
+    @classmethod
+    def embedded(cls, data_dir: Path, **overrides: Any) -> "ServiceSettings":
+        """Embedded mode: SQLite, the local-folder store and in-process workers under ``data_dir``."""
+        data_dir = Path(data_dir).resolve()
+        base: dict[str, Any] = dict(database_url=f"sqlite:///{data_dir / 'megovista.db'}",
+                                    store_url=(data_dir / "store").as_uri(), broker_url=None,
+                                    work_dir=data_dir / "work")
+        base.update(overrides)
+        return cls(**base)
+
+    def with_(self, **changes: Any) -> "ServiceSettings":
+        """A copy with some fields changed."""
+        return replace(self, **changes)
+
+    def to_env(self) -> dict[str, str]:
+        """The ``MEGOVISTA_*`` variables that rebuild these settings in another process."""
+        out: dict[str, str] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if v is None:
+                continue
+            if isinstance(v, tuple):
+                v = ",".join(v)
+            elif isinstance(v, bool):
+                v = "true" if v else "false"
+            out[ENV_PREFIX + f.name.upper()] = str(v)
+        return out
+
+
+def _parse(name: str, raw: str, default: Any) -> Any:
+    if name == "stages":
+        return tuple(s.strip() for s in raw.split(",") if s.strip())
+    if name == "work_dir":
+        return Path(raw)
+    if isinstance(default, bool):
+        return raw.strip().lower() in ("1", "true", "yes", "on")
+    try:
+        if isinstance(default, int):
+            return int(raw)
+        if isinstance(default, float):
+            return float(raw)
+    except ValueError:
+        raise InputError(f"{ENV_PREFIX}{name.upper()} must be a number, got {raw!r}",
+                         field=name) from None
+    return raw

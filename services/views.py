@@ -1,0 +1,104 @@
+"""Read models for the API: an episode with its stages, QC and errors, as JSON-ready dicts.
+
+Every lookup is scoped to a project: an episode of another project is *not found* (404), never
+*forbidden*, so a key cannot even learn that it exists.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from services.context import ServiceContext
+from services.models import Episode, QcResult, StageRun, UploadPart
+
+
+def iso(t: dt.datetime | None) -> str | None:
+    return None if t is None else t.isoformat(timespec="milliseconds") + "Z"
+
+
+def get_episode(s: Session, project: str, episode_id: str) -> Episode | None:
+    """The episode if it belongs to ``project``."""
+    ep = s.get(Episode, episode_id) if len(episode_id) <= 32 else None
+    if ep is None or ep.project != project:
+        return None
+    return ep
+
+
+def resolve(s: Session, ep: Episode) -> Episode:
+    """The episode that holds the work: the original of a deduplicated upload, else itself."""
+    if ep.duplicate_of:
+        orig = s.get(Episode, ep.duplicate_of)
+        if orig is not None and orig.project == ep.project:
+            return orig
+    return ep
+
+
+def stage_view(run: StageRun) -> dict[str, Any]:
+    return {"name": run.stage, "status": run.status, "progress": round(run.progress, 1),
+            "message": run.message, "attempt": run.attempt, "input_hash": run.input_hash,
+            "artifact_key": run.artifact_key, "reused": run.reused, "queued_at": iso(run.dispatched_at),
+            "started_at": iso(run.started_at), "finished_at": iso(run.finished_at),
+            "wall_time_s": run.wall_time_s, "peak_rss_bytes": run.peak_rss_bytes,
+            "heartbeat_at": iso(run.heartbeat_at), "error": run.error, "summary": run.summary}
+
+
+def qc_view(qc: QcResult | None) -> dict[str, Any] | None:
+    if qc is None:
+        return None
+    return {"verdict": qc.effective_verdict, "stage_verdict": qc.verdict, "gates": qc.gates,
+            "failing_gates": qc.failing_gates, "fitted_scale": qc.fitted_scale,
+            "created_at": iso(qc.created_at),
+            "override": None if qc.override_verdict is None else {
+                "verdict": qc.override_verdict, "reason": qc.override_reason, "by": qc.override_by,
+                "at": iso(qc.override_at)}}
+
+
+def episode_view(ctx: ServiceContext, s: Session, ep: Episode, full: bool = True) -> dict[str, Any]:
+    """The API's episode object (a deduplicated upload shows its original's processing)."""
+    requested = ep
+    ep = resolve(s, ep)
+    out: dict[str, Any] = {
+        "id": requested.id, "project": ep.project, "name": requested.name, "metadata": requested.meta,
+        "state": ep.state, "duplicate_of": requested.duplicate_of, "sha256": ep.sha256,
+        "size_bytes": ep.size_bytes, "created_at": iso(requested.created_at),
+        "committed_at": iso(ep.committed_at), "started_at": iso(ep.started_at),
+        "finished_at": iso(ep.finished_at), "published_at": iso(ep.published_at),
+        "publish_count": ep.publish_count, "last_error": ep.last_error, "plan": ep.plan,
+    }
+    if not full:
+        return out
+    runs = {r.stage: r for r in s.scalars(select(StageRun).where(StageRun.episode_id == ep.id))}
+    out["stages"] = [stage_view(runs[n]) for n in (ep.plan or []) if n in runs]
+    out["progress"] = round(sum(r.progress for r in runs.values()) / max(1, len(ep.plan or [])), 1)
+    t0, t1 = ep.committed_at, ep.finished_at
+    out["timings"] = {
+        "queue_to_first_stage_s": _secs(ep.committed_at, ep.started_at),
+        "total_s": _secs(t0, t1),
+        "stages_s": {n: runs[n].wall_time_s for n in (ep.plan or []) if n in runs},
+    }
+    out["params"] = ep.params
+    out["qc"] = qc_view(s.get(QcResult, ep.id))
+    out["recording"] = ep.recording_summary
+    if ep.state == "uploading":
+        parts = list(s.scalars(select(UploadPart).where(UploadPart.episode_id == ep.id)
+                               .order_by(UploadPart.number)))
+        out["upload"] = {"parts": [{"n": p.number, "size_bytes": p.size_bytes, "sha256": p.sha256}
+                                   for p in parts],
+                         "bytes_received": sum(p.size_bytes for p in parts),
+                         "max_part_bytes": ctx.settings.max_part_bytes}
+    return out
+
+
+def _secs(a: dt.datetime | None, b: dt.datetime | None) -> float | None:
+    return None if a is None or b is None else round((b - a).total_seconds(), 3)
+
+
+def count_by_state(s: Session, project: str) -> dict[str, int]:
+    rows = s.execute(select(Episode.state, func.count()).where(Episode.project == project,
+                                                               Episode.duplicate_of.is_(None))
+                     .group_by(Episode.state))
+    return {state: int(n) for state, n in rows}

@@ -1,0 +1,1 @@
+"""The Celery worker fleet: one queue per stage, thin tasks around :mod:`services.executor`."""
