@@ -13,11 +13,15 @@ import json
 import logging
 import os
 import tempfile
+from dataclasses import fields
 from pathlib import Path
 
 from services.settings import ServiceSettings
 
 DEFAULT_DATA = "megovista-data"
+# What --embedded decides itself (SQLite, the folder store, no broker, scratch under --data).
+EMBEDDED_OWN = {"database_url", "store_url", "broker_url", "work_dir", "s3_endpoint_url", "s3_region",
+                "s3_access_key", "s3_secret_key", "redis_key_prefix"}
 
 
 def _settings(a: argparse.Namespace) -> ServiceSettings:
@@ -25,9 +29,9 @@ def _settings(a: argparse.Namespace) -> ServiceSettings:
     if getattr(a, "workers", None):
         over["embedded_workers"] = a.workers
     if getattr(a, "embedded", False):
-        env = ServiceSettings.from_env()
-        keep = {k: getattr(env, k) for k in ("stages", "graph", "allow_ungated_publish", "lease_ttl_s",
-                                             "heartbeat_s", "reconcile_interval_s", "validate_decode")}
+        env = ServiceSettings.from_env()  # everything but where the data lives
+        keep = {f.name: getattr(env, f.name) for f in fields(env) if f.name not in EMBEDDED_OWN}
+        Path(a.data).mkdir(parents=True, exist_ok=True)
         return ServiceSettings.embedded(Path(a.data), **{**keep, **over})
     return ServiceSettings.from_env(**over)
 
@@ -78,9 +82,10 @@ def cmd_worker(a: argparse.Namespace) -> int:
     ctx = build_context(settings)  # checks the plan, the store and the database settings
     queues = a.queues or ",".join(list(ctx.plan.stages) + [CONTROL_QUEUE])
     unknown = sorted(set(queues.split(",")) - set(ctx.plan.stages) - {CONTROL_QUEUE})
-    if unknown:
-        raise SystemExit(f"error: unknown queue(s) {', '.join(unknown)}; the plan has "
-                         f"{', '.join(ctx.plan.stages)} and {CONTROL_QUEUE}")
+    if unknown:  # a stage not in the core yet: its worker waits for the stage to land
+        logging.getLogger(__name__).warning(
+            "queue(s) %s name no stage of the plan (%s); they stay empty until such a stage "
+            "is registered", ", ".join(unknown), ", ".join(ctx.plan.stages))
     ctx.db.dispose()
     app = make_celery(settings, ctx.plan)
     argv = ["worker", "-Q", queues, "--concurrency", str(a.concurrency), "--loglevel", a.log_level,

@@ -8,6 +8,7 @@ passes it down. :func:`upgrade` runs the Alembic migrations of ``migrations/`` p
 from __future__ import annotations
 
 import contextlib
+import os
 from pathlib import Path
 from typing import Iterator
 
@@ -16,7 +17,16 @@ from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.pool import NullPool
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-MIGRATIONS_DIR = REPO_ROOT / "migrations"
+
+
+def migrations_dir() -> Path:
+    """``MEGOVISTA_MIGRATIONS_DIR``, else ``migrations/`` beside the package (a checkout), else in
+    the working directory (an installed package run from the image's /app)."""
+    env = os.environ.get("MEGOVISTA_MIGRATIONS_DIR")
+    for cand in ([Path(env)] if env else []) + [REPO_ROOT / "migrations", Path.cwd() / "migrations"]:
+        if (cand / "env.py").exists():
+            return cand
+    raise FileNotFoundError("no migrations folder: set MEGOVISTA_MIGRATIONS_DIR")
 
 
 def make_engine(url: str, single_connection: bool = False) -> Engine:
@@ -86,8 +96,11 @@ def alembic_config(url: str):
     """The Alembic configuration of this repository, pointed at ``url``."""
     from alembic.config import Config
 
-    cfg = Config(str(REPO_ROOT / "alembic.ini"))
-    cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
+    folder = migrations_dir()
+    ini = folder.parent / "alembic.ini"
+    cfg = Config(str(ini)) if ini.exists() else Config()
+    cfg.set_main_option("script_location", str(folder))
+    cfg.set_main_option("path_separator", "os")
     cfg.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
     cfg.attributes["configure_logger"] = False
     return cfg

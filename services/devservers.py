@@ -71,12 +71,13 @@ class SeaweedServer:
 
     def stop(self) -> None:
         if self.process.poll() is None:
-            os.killpg(self.process.pid, signal.SIGTERM)
+            # weed server does not exit on SIGTERM within 15 s (seen with 4.48); its data is
+            # thrown away anyway, so it is killed outright.
             try:
-                self.process.wait(10)
-            except subprocess.TimeoutExpired:
                 os.killpg(self.process.pid, signal.SIGKILL)
-                self.process.wait(10)
+            except ProcessLookupError:
+                pass
+            self.process.wait(10)
         if self.own_dir:
             shutil.rmtree(self.data_dir, ignore_errors=True)
 

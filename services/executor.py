@@ -37,7 +37,7 @@ from sqlalchemy import select, update
 from sqlalchemy.exc import OperationalError
 
 from megovista_core.errors import InputError, QualityError, TransientError
-from megovista_core.pipeline import MANIFEST, StageInputs, input_hash, run_stage
+from megovista_core.pipeline import StageInputs, input_hash, run_stage
 from services import orchestrator
 from services.context import ServiceContext
 from services.models import (ACTIVE_STATES, CANCELED, FAILED, QUEUED, RUN_TERMINAL, RUNNING, SUCCEEDED,
@@ -264,9 +264,11 @@ def execute_stage(ctx: ServiceContext, episode_id: str, stage: str, owner: str |
                                StageInputs(recording, dep_folders, {}, {"recording": sha}),
                                folder, key, hb.progress)
             hb.beat()
+            if hb.abort == "lost":
+                raise StageAborted("lost")
+            ctx.store.upload_folder(folder, prefix)  # finished work is kept, even if canceled
             if hb.abort:
                 raise StageAborted(hb.abort)
-            ctx.store.upload_folder(folder, prefix)
         m = result.manifest
         ok = _record(ctx, run_id, token, status=SUCCEEDED, finished_at=utcnow(), progress=100.0,
                      message="done", wall_time_s=m.get("wall_time_s"), peak_rss_bytes=m.get("peak_rss_bytes"),

@@ -5,9 +5,10 @@ not processed twice).
 A retried init with the same idempotency key returns the same episode. A commit with a
 missing part or a size/hash mismatch leaves the upload open (re-send the part, commit again);
 a file that is not a valid recording fails the episode at commit with the validator's message
-(topic, field, rule). A committed file whose sha256 equals that of an episode of the same
-project that has not failed or been canceled is not processed again: the new episode becomes
-a pointer (``duplicate_of``) to the first.
+(topic, field, rule). A committed file whose sha256 and stage parameters equal those of an episode
+of the same project that has not failed or been canceled is not processed again: the new
+episode becomes a pointer (``duplicate_of``) to the first. (Across projects nothing is shared,
+so a key cannot learn what another project uploaded.)
 """
 
 from __future__ import annotations
@@ -200,17 +201,18 @@ def commit(ctx: ServiceContext, ep: Episode, size_bytes: int | None = None,
             ctx.store.delete_prefix(keys.parts_prefix(ep.id))
             raise
         with ctx.db.session() as s:
-            original = s.scalar(select(Episode).where(
+            candidates = s.scalars(select(Episode).where(
                 Episode.project == ep.project, Episode.sha256 == digest, Episode.id != ep.id,
                 Episode.duplicate_of.is_(None), Episode.state.notin_((FAILED, CANCELED, UPLOADING)))
-                .order_by(Episode.created_at).limit(1))
+                .order_by(Episode.created_at))
+            original = next((c for c in candidates if (c.params or {}) == (ep.params or {})), None)
         if original is None:
             ctx.store.put_file(keys.recording_key(ep.id), path)
     now = utcnow()
     with ctx.db.session() as s:
         e = s.get(Episode, ep.id)
         e.size_bytes, e.sha256, e.committed_at = total, digest, now
-        e.recording_summary = summary.to_dict()
+        e.recording_summary = {**summary.to_dict(), "path": keys.recording_key(ep.id)}
         if original is not None:
             e.duplicate_of = original.id
             record_event(s, e, "deduplicated", detail={"duplicate_of": original.id})

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -37,7 +38,7 @@ class FusionParams:
             this for bilinear reading; otherwise (a depth edge) the nearest one is read.
     """
 
-    agree_rel: float = 0.02
+    agree_rel: float = 0.04
     win_ratio: float = 2.0
     disagree_penalty: float = 0.5
     min_confidence: float = 0.2
@@ -60,41 +61,37 @@ def sample_disparity(disparity: NDArray[np.float32], confidence: NDArray[np.floa
     Returns:
         (d, c): (...) disparity (NaN invalid) and confidence (0 invalid).
     """
+    shape = xy.shape[:-1]
+    xy = np.ascontiguousarray(xy.reshape(-1, 1, 2) if xy.ndim != 3 else xy, dtype=F32)
+    valid = ~np.isnan(disparity)
+    d0 = np.where(valid, disparity, F32(0.0)).astype(F32)
+    c0 = np.where(valid, confidence, F32(0.0)).astype(F32)
+    # Span of each 2×2 block whose top-left is (x, y); an invalid member makes it infinite.
+    hi = np.where(valid, disparity, F32(np.inf)).astype(F32)
+    lo = np.where(valid, disparity, F32(-np.inf)).astype(F32)
+    k = np.ones((2, 2), np.uint8)
+    span = cv2.dilate(hi, k, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE) - cv2.erode(
+        lo, k, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+    flo = np.floor(xy)
+    lin = dict(interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    near = dict(interpolation=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    s = cv2.remap(np.nan_to_num(span, nan=np.inf, posinf=1e9, neginf=1e9), flo, None,
+                  interpolation=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=1e9)
+    smooth = s < edge_px
+    bd = cv2.remap(d0, xy, None, **lin)
+    bc = cv2.remap(c0, xy, None, **lin)
+    nd = cv2.remap(d0, xy, None, **near)
+    nc = cv2.remap(c0, xy, None, **near)
+    nv = cv2.remap(valid.astype(np.uint8), xy, None, **near) > 0
     h, w = disparity.shape
-    x = xy[..., 0].astype(np.float64)
-    y = xy[..., 1].astype(np.float64)
+    x, y = xy[..., 0], xy[..., 1]
     inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
-    x = np.where(inside, x, 0.0)
-    y = np.where(inside, y, 0.0)
-    x0 = np.minimum(np.floor(x).astype(np.intp), max(w - 2, 0))
-    y0 = np.minimum(np.floor(y).astype(np.intp), max(h - 2, 0))
-    x1 = np.minimum(x0 + 1, w - 1)
-    y1 = np.minimum(y0 + 1, h - 1)
-    fx = (x - x0).astype(F32)
-    fy = (y - y0).astype(F32)
-    d00, d01 = disparity[y0, x0], disparity[y0, x1]
-    d10, d11 = disparity[y1, x0], disparity[y1, x1]
-    c00, c01 = confidence[y0, x0], confidence[y0, x1]
-    c10, c11 = confidence[y1, x0], confidence[y1, x1]
-    w00, w01 = (1 - fx) * (1 - fy), fx * (1 - fy)
-    w10, w11 = (1 - fx) * fy, fx * fy
-    with np.errstate(invalid="ignore"):
-        stack = np.stack([d00, d01, d10, d11])
-        span = np.nanmax(np.where(np.isnan(stack), -np.inf, stack), 0) - np.nanmin(
-            np.where(np.isnan(stack), np.inf, stack), 0)
-    smooth = ~np.isnan(stack).any(0) & (span < edge_px)
-    bil_d = w00 * d00 + w01 * d01 + w10 * d10 + w11 * d11
-    bil_c = w00 * c00 + w01 * c01 + w10 * c10 + w11 * c11
-    xn = np.clip(np.rint(x).astype(np.intp), 0, w - 1)
-    yn = np.clip(np.rint(y).astype(np.intp), 0, h - 1)
-    near_d = disparity[yn, xn]
-    near_c = confidence[yn, xn]
-    d = np.where(smooth, bil_d, near_d).astype(F32)
-    c = np.where(smooth, bil_c, near_c).astype(F32)
-    bad = ~inside | np.isnan(d)
+    d = np.where(smooth, bd, nd).astype(F32)
+    c = np.where(smooth, bc, nc).astype(F32)
+    bad = ~inside | ~(smooth | nv)
     d[bad] = np.nan
     c[bad] = 0.0
-    return d, c
+    return d.reshape(shape), c.reshape(shape)
 
 
 def disparity_to_range(d: NDArray[np.float32], fb: float, ray_z: NDArray[np.float32]) -> NDArray[np.float32]:
@@ -162,23 +159,26 @@ def fuse_pairs(ranges: list[NDArray[np.float32]], confs: list[NDArray[np.float32
     return r, c
 
 
-def image_defect(region: NDArray, dark_level: float = 6.0, bright_level: float = 250.0,
-                 fraction: float = 0.9) -> str | None:
+def image_defect(region: NDArray, dark_level: int = 6, bright_level: int = 250,
+                 fraction: float = 0.9, step: int = 2) -> str | None:
     """Whether an image region is unusable for matching.
 
     Args:
-        region: (h, w[, 3]) uint8 pixels (the lens' inside).
+        region: (h, w[, 3]) uint8 pixels.
         dark_level, bright_level: grey levels at or beyond which a pixel is black / saturated.
         fraction: share of such pixels that makes the region so.
+        step: every ``step``-th pixel along each axis is looked at.
 
     Returns:
         ``"black"``, ``"saturated"`` or None.
     """
-    if region.size == 0:
+    sub = region[::step, ::step]
+    if sub.size == 0:
         return None
-    g = region.mean(axis=2) if region.ndim == 3 else region.astype(np.float64)
-    if np.mean(g <= dark_level) >= fraction:
+    g = cv2.cvtColor(np.ascontiguousarray(sub), cv2.COLOR_BGR2GRAY) if sub.ndim == 3 else sub
+    n = g.size
+    if cv2.countNonZero((g <= dark_level).view(np.uint8)) >= fraction * n:
         return "black"
-    if np.mean(g >= bright_level) >= fraction:
+    if cv2.countNonZero((g >= bright_level).view(np.uint8)) >= fraction * n:
         return "saturated"
     return None

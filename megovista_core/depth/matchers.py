@@ -55,6 +55,12 @@ class ConfidenceParams:
         texture_window: side of the window of the texture measure, pixels.
         ncc_window: side of the window of the correlation measure, pixels.
         ncc_floor: correlation at and below which match quality is 0.
+        edge_window: side of the window over which the disparity's spread is measured.
+        edge_rel: spread (relative to the disparity, plus half a pixel) at which the edge
+            term falls to e^-1: pixels at a depth discontinuity, where matchers fatten the
+            foreground over the background, are distrusted.
+        band_edge_px: disparities this close to the top of the search range are dropped
+            (the true match is probably beyond it: something nearer than the range allows).
     """
 
     lr_sigma_px: float = 0.75
@@ -63,6 +69,9 @@ class ConfidenceParams:
     texture_window: int = 7
     ncc_window: int = 7
     ncc_floor: float = 0.3
+    edge_window: int = 5
+    edge_rel: float = 0.05
+    band_edge_px: float = 1.0
 
 
 def to_gray(image: NDArray) -> NDArray[np.uint8]:
@@ -121,6 +130,35 @@ def ncc_quality(ref: NDArray, partner: NDArray, disparity: NDArray[np.float32],
     zncc = cab / np.sqrt(np.maximum(va * vb, F32(1e-3)))
     q = (zncc - F32(params.ncc_floor)) / F32(1.0 - params.ncc_floor)
     return np.clip(q, 0.0, 1.0).astype(F32)
+
+
+def edge_confidence(disparity: NDArray[np.float32], params: ConfidenceParams) -> NDArray[np.float32]:
+    """Edge term: ``exp(-(spread / (edge_rel·d + 0.5))²)`` of the windowed disparity spread.
+
+    Args:
+        disparity: (H, W) float32 (NaN: none; ignored in the spread).
+        params: confidence parameters.
+
+    Returns:
+        (H, W) float32 in (0, 1].
+    """
+    valid = ~np.isnan(disparity)
+    k = np.ones((params.edge_window, params.edge_window), np.uint8)
+    hi = cv2.dilate(np.where(valid, disparity, F32(-1e6)).astype(F32), k)
+    lo = cv2.erode(np.where(valid, disparity, F32(1e6)).astype(F32), k)
+    spread = np.maximum(hi - lo, F32(0.0))
+    tol = F32(params.edge_rel) * np.nan_to_num(disparity, nan=0.0) + F32(0.5)
+    return np.exp(-(spread / tol) ** 2).astype(F32)
+
+
+def finish_confidence(disparity: NDArray[np.float32], confidence: NDArray[np.float32],
+                      min_disparity: int, num_disparities: int, params: ConfidenceParams) -> None:
+    """Apply the edge term and the search-range rule in place (shared by every backend)."""
+    top = F32(min_disparity + num_disparities - 1 - params.band_edge_px)
+    with np.errstate(invalid="ignore"):
+        disparity[disparity >= top] = np.nan
+    confidence *= edge_confidence(disparity, params)
+    confidence[np.isnan(disparity)] = 0.0
 
 
 def lr_consistency(disp_ref: NDArray[np.float32], disp_partner: NDArray[np.float32],
@@ -186,8 +224,9 @@ class SgbmParams:
         speckle_window: speckle filter's largest blob removed, pixels (0: off).
         speckle_range: disparity step that splits blobs, pixels.
         mode: ``sgbm`` (5 paths), ``hh`` (8 paths), ``3way`` or ``hh4``.
-        left_right: compute the partner-referenced map for the full left–right check (else
-            SGBM's internal one-pixel check alone, cheaper, and a binary LR term).
+        left_right: also compute the partner-referenced map with a second SGBM pass for a
+            graded left–right term (twice the cost); otherwise SGBM's internal check on its
+            own cost volume (``disp12MaxDiff`` = 1 px) makes the left–right term binary.
         color: match the BGR images (else grey).
         confidence: confidence terms.
     """
@@ -198,8 +237,8 @@ class SgbmParams:
     uniqueness_ratio: int = 5
     speckle_window: int = 60
     speckle_range: int = 2
-    mode: str = "sgbm"
-    left_right: bool = True
+    mode: str = "3way"
+    left_right: bool = False
     color: bool = False
     confidence: ConfidenceParams = ConfidenceParams()
 
@@ -264,8 +303,9 @@ class SgbmMatcher(StereoMatcher):
             rdisp = -rraw.astype(F32) * F32(1.0 / 16.0)
             rdisp[rraw <= (right.getMinDisparity() - 1) * 16] = np.nan
             conf *= lr_consistency(disp, rdisp, p.confidence)
-        conf[np.isnan(disp)] = 0.0
-        return MatchResult(disp, conf.astype(F32))
+        conf = conf.astype(F32)
+        finish_confidence(disp, conf, int(min_disparity), num_disparities, p.confidence)
+        return MatchResult(disp, conf)
 
 
 # ---------------------------------------------------------------------------- ONNX
@@ -387,8 +427,9 @@ class OnnxMatcher(StereoMatcher):
             rdisp, _ = self._run(np.ascontiguousarray(partner[:, ::-1]), np.ascontiguousarray(ref[:, ::-1]))
             rdisp = np.ascontiguousarray(rdisp[:, ::-1])
             conf *= lr_consistency(disp, rdisp, p.confidence)
-        conf[np.isnan(disp)] = 0.0
-        return MatchResult(disp, conf.astype(F32))
+        conf = conf.astype(F32)
+        finish_confidence(disp, conf, int(min_disparity), int(num_disparities), p.confidence)
+        return MatchResult(disp, conf)
 
 
 def make_matcher(kind: str = "sgbm", sgbm: SgbmParams | None = None,

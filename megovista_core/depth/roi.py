@@ -20,7 +20,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from megovista_core.depth.config import DepthRig
+from megovista_core.depth.config import DepthRig, RoiParams
 from megovista_core.depth.fusion import disparity_to_range, fuse_pairs, image_defect, sample_disparity
 from megovista_core.depth.point import NONE, PointRange, point_range
 from megovista_core.depth.rectify import RectifiedPair
@@ -96,53 +96,85 @@ def _mid_window(bbox: Sequence[float], margin: int, width: int, height: int) -> 
     return u0, v0, u1, v1
 
 
+def _bounds(xy: NDArray[np.float32], inside: NDArray[np.bool_], pad: int) -> tuple[int, int, int, int]:
+    """Integer bounding window (half-open) of the rectified points of the inside pixels."""
+    x = np.where(inside, xy[..., 0], np.float32(np.nan))
+    y = np.where(inside, xy[..., 1], np.float32(np.nan))
+    return (int(math.floor(np.nanmin(x))) - pad, int(math.floor(np.nanmin(y))) - pad,
+            int(math.ceil(np.nanmax(x))) + pad + 1, int(math.ceil(np.nanmax(y))) + pad + 1)
+
+
+def _band(pair: RectifiedPair, rz: NDArray[np.float32], p: RoiParams) -> tuple[int, int]:
+    d_lo = int(math.floor(pair.fb / (p.range_max_m * float(rz.max()))))
+    d_hi = pair.fb / (p.range_min_m * float(rz.min()))
+    return d_lo, int(min(MAX_DISPARITIES, math.ceil((d_hi - d_lo + 1) / 16.0) * 16))
+
+
 def _plan(rig: DepthRig, partner: str, win: tuple[int, int, int, int]) -> _PairPlan | None:
-    """Choose the focal scale, the rectified window and the disparity band of one pair."""
+    """Choose the focal scale, the rectified window and the disparity band of one pair.
+
+    The scale is the largest whose window samples the box at most ``max_density`` times as
+    densely as MID and fits ``max_window_px`` (window areas scale with the focal squared).
+    """
     p = rig.params.roi
     u0, v0, u1, v1 = win
-    plan = None
     pad = rig.params.sgbm.block_size + 2
-    for scale in p.focal_scales:
-        pair = rig.rectification(scale).pairs[partner]
-        grid = pair.mid_grid
-        inside = grid.inside[v0:v1, u0:u1]
-        if inside.mean() < p.min_common_frac:
-            return None
-        xy = grid.xy[v0:v1, u0:u1]
-        rz = grid.ray_z[v0:v1, u0:u1]
-        pts = xy[inside]
-        x0 = int(math.floor(pts[:, 0].min())) - pad
-        x1 = int(math.ceil(pts[:, 0].max())) + pad + 1
-        y0 = int(math.floor(pts[:, 1].min())) - pad
-        y1 = int(math.ceil(pts[:, 1].max())) + pad + 1
-        z = rz[inside]
-        d_lo = int(math.floor(pair.fb / (p.range_max_m * float(z.max()))))
-        d_hi = pair.fb / (p.range_min_m * float(z.min()))
-        n = int(min(MAX_DISPARITIES, math.ceil((d_hi - d_lo + 1) / 16.0) * 16))
-        plan = _PairPlan(pair, xy, inside, rz, (x0, y0, x1, y1), d_lo, n)
-        area = (x1 - x0) * (y1 - y0)
-        if (area <= p.max_density * inside.sum()
-                and (x1 - x0 + sum(rig.matcher.margins(n))) * (y1 - y0) <= p.max_window_px):
+    scales = p.focal_scales
+    top = rig.rectification(scales[0]).pairs[partner].mid_grid
+    inside = top.inside[v0:v1, u0:u1]
+    n_in = int(inside.sum())
+    if n_in == 0 or n_in < p.min_common_frac * inside.size:
+        return None
+    x0, y0, x1, y1 = _bounds(top.xy[v0:v1, u0:u1], inside, 0)
+    rz = top.ray_z[v0:v1, u0:u1][inside]
+    top_pair = rig.rectification(scales[0]).pairs[partner]
+    _, n_top = _band(top_pair, rz, p)
+    chosen = scales[-1]
+    for s in scales:
+        k = s / scales[0]
+        w, h, n = (x1 - x0) * k, (y1 - y0) * k, n_top * k
+        if w * h <= p.max_density * n_in and (w + 2 * pad + sum(rig.matcher.margins(int(n)))) * (h + 2 * pad) <= p.max_window_px:
+            chosen = s
             break
-    return plan
+    pair = rig.rectification(chosen).pairs[partner]
+    grid = pair.mid_grid
+    xy = grid.xy[v0:v1, u0:u1]
+    inside = grid.inside[v0:v1, u0:u1]
+    if not inside.any():
+        return None
+    rzw = grid.ray_z[v0:v1, u0:u1]
+    d_lo, n = _band(pair, rzw[inside], p)
+    return _PairPlan(pair, xy, inside, rzw, _bounds(xy, inside, pad), d_lo, n)
 
 
-def _pair_depth(rig: DepthRig, images: Mapping[str, NDArray], plan: _PairPlan
-                ) -> tuple[NDArray[np.float32], NDArray[np.float32], str | None]:
-    """Range and confidence of one pair on the MID window (NaN / 0 where none)."""
-    pair = plan.pair
-    x0, y0, x1, y1 = plan.window
-    n, d_lo = plan.n_disp, plan.d_lo
+def _match_window(rig: DepthRig, images: Mapping[str, NDArray], pair: RectifiedPair,
+                  window: tuple[int, int, int, int], d_lo: int, n: int
+                  ) -> tuple[NDArray[np.float32], NDArray[np.float32]] | str:
+    """Match one rectified window over disparities ``[d_lo, d_lo + n)``.
+
+    Returns:
+        (disparity, confidence) on the window, or the partner's image defect.
+    """
+    x0, y0, x1, y1 = window
     ml, mr = rig.matcher.margins(n)
     ref = pair.rectify_window(images["mid"], "ref", (x0 - ml, y0, x1 + mr, y1))
     part = pair.rectify_window(images[pair.partner], "partner", (x0 - ml - d_lo, y0, x1 + mr - d_lo, y1))
     defect = image_defect(part[:, ml:ml + x1 - x0])
     if defect is not None:
-        empty = np.full(plan.inside.shape, np.nan, F32)
-        return empty, np.zeros_like(empty), defect
+        return defect
     res = rig.matcher.match(ref, part, 0, n)
-    disp = res.disparity[:, ml:ml + x1 - x0] + F32(d_lo)
-    conf = res.confidence[:, ml:ml + x1 - x0]
+    return res.disparity[:, ml:ml + x1 - x0] + F32(d_lo), res.confidence[:, ml:ml + x1 - x0]
+
+
+def _pair_depth(rig: DepthRig, images: Mapping[str, NDArray], plan: _PairPlan) -> tuple[NDArray[np.float32], NDArray[np.float32], str | None]:
+    """Range and confidence of one pair on the MID window (NaN / 0 where none)."""
+    pair = plan.pair
+    got = _match_window(rig, images, pair, plan.window, plan.d_lo, plan.n_disp)
+    if isinstance(got, str):
+        empty = np.full(plan.inside.shape, np.nan, F32)
+        return empty, np.zeros_like(empty), got
+    disp, conf = got
+    x0, y0 = plan.window[:2]
     local = plan.xy - np.array([x0, y0], F32)
     d, c = sample_disparity(disp, conf, local, rig.params.fusion.edge_disparity_px)
     d[~plan.inside] = np.nan
@@ -173,7 +205,8 @@ def roi_depth(images: Mapping[str, NDArray], requests: Sequence[RoiRequest], rig
         u0, v0, u1, v1 = win
         plans = [pl for pl in (_plan(rig, s, win) for s in rig.partners) if pl is not None]
         if rig.params.roi.pairs == "best" and len(plans) > 1:
-            plans = [max(plans, key=lambda pl: float(pl.inside.mean()))]
+            # The pair that sees most of the box, nearest its view's centre (least stretched).
+            plans = [max(plans, key=lambda pl: float(pl.inside.mean() * pl.ray_z[pl.inside].mean()))]
         if not plans:
             out.append(RoiDepth(req, OUTSIDE_COMMON_VIEW, (u0, v0)))
             continue

@@ -214,6 +214,11 @@ def import_aria(src: str | Path, out: str | Path, reference_dir: str | Path | No
     if dc is None:
         raise InputError(f"{path} has no device calibration", topic=str(path),
                          field="calibration", rule="Aria recordings carry a factory calibration")
+    if reference_dir is not None:
+        vio = p.get_stream_id_from_label(VIO_STREAM)
+        if vio is None or p.get_num_data(vio) < 2:
+            raise InputError(f"{path} has no on-device VIO for --reference", topic=str(path),
+                             field=VIO_STREAM, rule="--reference needs the VIO stream (Gen2)")
     labels = list(dc.get_camera_labels())
     cam_map = dict(options.cameras) if options.cameras else default_cameras(labels)
     if "mid" not in cam_map:
@@ -331,10 +336,7 @@ def import_aria(src: str | Path, out: str | Path, reference_dir: str | Path | No
 def _write_vio_reference(p: Any, path: Path, folder: Path, device_from_mid: Rigid3,
                          report: ImportReport) -> None:
     sid = p.get_stream_id_from_label(VIO_STREAM)
-    n = p.get_num_data(sid) if sid is not None else 0
-    if n < 2:
-        raise InputError(f"{path} has no on-device VIO for --reference", topic=str(path),
-                         field=VIO_STREAM, rule="--reference needs the VIO stream (Gen2)")
+    n = p.get_num_data(sid)
     ts, R, t = [], [], []
     for i in range(n):
         v = p.get_vio_high_freq_data_by_index(sid, i)

@@ -2,7 +2,9 @@
 a recording (DESIGN 4.1), optionally with a reference folder (4.3) that ``megovista eval``
 scores without hand-eye calibration.
 
-Cameras: ``cam0 → mid``, ``cam1 → left`` (``cam2 → right`` when a third exists) by default;
+Cameras: ``cam0 → mid``, ``cam1 → left`` by default (``camera_names`` renames them, e.g.
+``mid,right``: EuRoC's cam1 sits 11 cm along cam0's +x, i.e. to its right, TUM-VI's to its
+left; the geometry is in ``cam_from_rig`` either way);
 EuRoC's pinhole-radtan images are resampled into exact equidistant KB4 images (field of view
 kept), TUM-VI's equidistant cameras are KB4 already and keep their images (16-bit PNGs are
 scaled to 8 bits). Calibration from each ``sensor.yaml`` (``T_BS`` is body_from_sensor), or
@@ -103,7 +105,8 @@ def _sensor(folder: Path) -> dict:
     return F.read_yaml(p) if p.is_file() else {}
 
 
-def _rig_from_sensors(mav: Path, folders: list[Path], names: tuple[str, ...]) -> _Rig:
+def _rig_from_sensors(mav: Path, folders: list[Path], names: tuple[str, ...],
+                      notes: list[str]) -> _Rig:
     cams: dict[str, SourceCamera] = {}
     t_bs: list[Rigid3] = []
     for folder, name in zip(folders, names):
@@ -127,7 +130,10 @@ def _rig_from_sensors(mav: Path, folders: list[Path], names: tuple[str, ...]) ->
     body_from_imu = None
     if (mav / "imu0").is_dir():
         d = _sensor(mav / "imu0")
-        body_from_imu = F.read_t_bs(d, str(mav / "imu0" / "sensor.yaml")) or Rigid3.identity()
+        body_from_imu = F.read_t_bs(d, str(mav / "imu0" / "sensor.yaml"))
+        if body_from_imu is None:
+            notes.append("imu0 has no T_BS: the IMU is taken as the body frame")
+            body_from_imu = Rigid3.identity()
         imu_from_rig = body_from_imu.inverse() @ body_from_rig
     return _Rig(SourceRig(cams, imu_from_rig, 0, {}), body_from_rig, body_from_imu)
 
@@ -261,7 +267,7 @@ def import_asl(src: str | Path, out: str | Path, reference_dir: str | Path | Non
                                len(folders), notes)
         folders = folders[:len(rig.source.cameras)]
     else:
-        rig = _rig_from_sensors(mav, folders, names)
+        rig = _rig_from_sensors(mav, folders, names, notes)
     used = names[:len(folders)]
     report.camera_map = {n: f.name for n, f in zip(used, folders)}
 
@@ -286,6 +292,11 @@ def import_asl(src: str | Path, out: str | Path, reference_dir: str | Path | Non
     elif imu_csv.is_file():
         notes.append("imu0 has no extrinsics to the cameras: the IMU is left out")
 
+    gt_path = _ground_truth_path(mav, options) if reference_dir is not None else None
+    if gt_path is not None and rig.body_from_rig is None:
+        raise InputError("the rig's pose in the ground truth's body frame is unknown",
+                         topic=str(mav / "cam0" / "sensor.yaml"), field="T_BS",
+                         rule="--reference needs cam0's T_BS or a camera-IMU calibration")
     calibration, conversions = convert_rig(rig.source, options.policy)
     sizes = {n: (rig.source.cameras[n].model.width, rig.source.cameras[n].model.height)
              for n in used}
@@ -301,23 +312,23 @@ def import_asl(src: str | Path, out: str | Path, reference_dir: str | Path | Non
                     n_frames=len(frame_ts), image_format=options.image_format,
                     jpeg_quality=options.jpeg_quality, progress=progress)
 
-    if reference_dir is not None:
-        _write_asl_reference(mav, Path(reference_dir), rig, frame_ts, options, report)
+    if gt_path is not None and reference_dir is not None:
+        _write_asl_reference(gt_path, Path(reference_dir), rig.body_from_rig, frame_ts,
+                             options, report)
     return report
 
 
-def _write_asl_reference(mav: Path, folder: Path, rig: _Rig, frame_ts: NDArray[np.int64],
-                         options: AslImportOptions, report: ImportReport) -> None:
-    gt_path = _ground_truth_path(mav, options)
-    if rig.body_from_rig is None:
+def _write_asl_reference(gt_path: Path, folder: Path, body_from_rig: Rigid3 | None,
+                         frame_ts: NDArray[np.int64], options: AslImportOptions,
+                         report: ImportReport) -> None:
+    if body_from_rig is None:  # checked before the recording was written
         raise InputError("the rig's pose in the ground truth's body frame is unknown",
-                         topic=str(mav / "cam0" / "sensor.yaml"), field="T_BS",
-                         rule="--reference needs cam0's T_BS or a camera-IMU calibration")
+                         field="T_BS", rule="--reference needs cam0's T_BS")
     traj = F.read_pose_csv(gt_path)
     gt_yaml = gt_path.parent / "sensor.yaml"
     body_from_s = (F.read_t_bs(F.read_yaml(gt_yaml), str(gt_yaml)) if gt_yaml.is_file()
                    else None) or Rigid3.identity()
-    cluster_from_rig = body_from_s.inverse() @ rig.body_from_rig
+    cluster_from_rig = body_from_s.inverse() @ body_from_rig
     inside = (frame_ts >= traj.timestamps_ns[0]) & (frame_ts <= traj.timestamps_ns[-1])
     info = {"source": str(gt_path), "format": options.flavour,
             "head_cluster": "the ground-truth CSV's R_from_S poses (S: its sensor)",

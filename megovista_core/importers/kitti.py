@@ -242,6 +242,16 @@ def import_kitti(src: str | Path, out: str | Path, reference_dir: str | Path | N
         ts = np.array([round(i * 1e9 / options.fps) for i in range(n)], np.int64)
         time_note = f"no times.txt: frames 1/{options.fps:g} s apart from 0"
     m = min(n, options.max_frames) if options.max_frames else n
+    poses = None
+    if reference_dir is not None:
+        poses_path = root / "poses.txt"
+        if not poses_path.is_file():
+            raise InputError(f"{root} has no poses.txt for --reference", topic=str(poses_path),
+                             rule="--reference needs the ground-truth poses.txt")
+        poses = read_poses(poses_path)
+        if len(poses) != n:
+            raise InputError(f"poses.txt has {len(poses)} poses for {n} frames",
+                             topic=str(poses_path), field="lines", rule="one pose per frame")
     probe = cv2.imread(str(left_files[0]), cv2.IMREAD_UNCHANGED)
     if probe is None:
         raise InputError(f"cannot read image {left_files[0]}", topic=str(left_files[0]),
@@ -269,20 +279,13 @@ def import_kitti(src: str | Path, out: str | Path, reference_dir: str | Path | N
                     n_frames=m, image_format=options.image_format,
                     jpeg_quality=options.jpeg_quality, progress=progress)
 
-    if reference_dir is not None:
-        poses_path = root / "poses.txt"
-        if not poses_path.is_file():
-            raise InputError(f"{root} has no poses.txt for --reference", topic=str(poses_path),
-                             rule="--reference needs the ground-truth poses.txt")
-        T = read_poses(poses_path)
-        if len(T) != n:
-            raise InputError(f"poses.txt has {len(T)} poses for {n} frames",
-                             topic=str(poses_path), field="lines", rule="one pose per frame")
+    if poses is not None and reference_dir is not None:
+        T = poses
         traj = PoseTrajectory(ts[:m], T[:m, :3, :3], T[:m, :3, 3])
         # poses.txt tracks camera 0 (the reference camera of calib.txt).
         cluster_from_rig = left_from_ref.inverse()
         write_reference(Path(reference_dir), traj, cluster_from_rig,
-                        {"source": str(poses_path), "format": "kitti",
+                        {"source": str(root / "poses.txt"), "format": "kitti",
                          "head_cluster": "poses.txt (camera 0 in the first frame's camera 0)",
                          "cluster_from_rig": f"cam0_from_mid = inv({p_left}'s [R | t])",
                          "frames": m})

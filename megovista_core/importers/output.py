@@ -44,7 +44,7 @@ class ImportReport:
             camera (or otherwise unusable), not written.
         duration_s, fps: of the written frames.
         cameras: per camera name, the conversion summary (source model, method, refit error).
-        camera_map: our name -> the source's camera name.
+        camera_map: our camera name -> the source's (and ``imu`` -> the IMU used, for Aria).
         imu_samples, imu_rate_hz, imu_dropped: the IMU as written (0 / None without one).
         time_offset_ns: the calibration's IMU clock offset.
         reference: the reference folder written, if any.

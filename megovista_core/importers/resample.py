@@ -3,8 +3,9 @@
 A foreign camera whose model is not Kannala–Brandt gets a new image whose calibration is
 exactly KB4: every target pixel is unprojected with the target model, projected into the
 source image with the source model, and sampled there. The calibration written into the
-recording is then the target's, with no approximation; what remains is interpolation (cubic,
-on sample positions that OpenCV quantises to 1/32 px, i.e. at most 1/64 px off).
+recording is then the target's, with no approximation; what remains is interpolation
+(Lanczos-4 by default, on sample positions that OpenCV quantises to 1/32 px, i.e. at most
+1/64 px off; measured on an analytic image: < 0.01 px of flow, 0.1–0.2 grey-level RMS).
 
 Two targets:
 * :func:`equidistant_target` — ``r = θ`` (KB4 with ``k = 0``) on an image of the chosen size,
@@ -141,11 +142,11 @@ class Resampler:
     map_x: NDArray[np.float32]
     map_y: NDArray[np.float32]
     valid: NDArray[np.bool_]
-    interpolation: str = "cubic"
+    interpolation: str = "lanczos"
 
     @staticmethod
     def build(source: CameraModel, target: KannalaBrandt, region: PixelRegion | None = None,
-              interpolation: str = "cubic") -> "Resampler":
+              interpolation: str = "lanczos") -> "Resampler":
         """Compute the maps.
 
         Args:

@@ -79,7 +79,7 @@ class ConversionPolicy:
 
     refit_tolerance_px: float = 0.1
     sizes: dict[str, tuple[int, int]] = field(default_factory=dict)
-    interpolation: str = "cubic"
+    interpolation: str = "lanczos"
 
 
 @dataclass(frozen=True)
@@ -90,8 +90,9 @@ class CameraConversion:
         name, label: ours and the source's.
         source: the source model.
         target: the KB4 model written into the calibration.
-        method: ``kept`` (already KB4), ``equidistant`` (resampled from a pinhole),
-            ``refit`` (refit KB4, image kept) or ``refit+resampled``.
+        method: ``kept`` (already KB4), ``resized`` (KB4 resampled to another size),
+            ``equidistant`` (resampled from a pinhole), ``refit`` (refit KB4, image kept) or
+            ``refit+resampled``.
         resampler: the resampling maps (None when images are kept).
         refit: the refit's error report (None unless refit).
     """
@@ -126,13 +127,29 @@ class CameraConversion:
         return out
 
 
+def _resized(kb: KannalaBrandt, size: tuple[int, int]) -> KannalaBrandt:
+    """The same lens on an image of ``size``: scaled when the aspect ratio allows it, else the
+    equidistant camera that keeps the field of view."""
+    w, h = int(size[0]), int(size[1])
+    scaled = kb.scaled(w / kb.width)
+    if (scaled.width, scaled.height) == (w, h):
+        return scaled
+    return equidistant_target(kb, w, h)
+
+
 def convert_camera(cam: SourceCamera, policy: ConversionPolicy) -> CameraConversion:
     """Choose and build the KB4 target of one camera (see the module docstring)."""
     model = cam.model
     size = policy.sizes.get(cam.name)
-    if isinstance(model, KannalaBrandt) and size is None:
-        return CameraConversion(cam.name, cam.label, model, model, "kept")
-    if isinstance(model, (PinholeRadtan, KannalaBrandt)):
+    if size is not None and tuple(size) == (model.width, model.height):
+        size = None
+    if isinstance(model, KannalaBrandt):
+        if size is None:
+            return CameraConversion(cam.name, cam.label, model, model, "kept")
+        target = _resized(model, size)
+        rs = Resampler.build(model, target, cam.region, policy.interpolation)
+        return CameraConversion(cam.name, cam.label, model, target, "resized", rs)
+    if isinstance(model, PinholeRadtan):
         w, h = size or (model.width, model.height)
         target = equidistant_target(model, w, h)
         rs = Resampler.build(model, target, cam.region, policy.interpolation)
@@ -144,8 +161,8 @@ def convert_camera(cam: SourceCamera, policy: ConversionPolicy) -> CameraConvers
             raise InputError(f"camera {cam.label} cannot be refit to KB4: {e}",
                              topic=cam.label, field="calibration",
                              rule="the camera's valid region must hold enough pixels") from None
-        if size is not None and size != (kb.width, kb.height):
-            kb = kb.scaled(size[0] / kb.width)
+        if size is not None:
+            kb = _resized(kb, size)
         if rep.max_px > policy.refit_tolerance_px or size is not None:
             rs = Resampler.build(model, kb, cam.region, policy.interpolation)
             return CameraConversion(cam.name, cam.label, model, kb, "refit+resampled", rs, rep)

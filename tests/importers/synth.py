@@ -9,8 +9,10 @@ importer makes of them can be compared with a direct render through the importer
   stereo partner 11 cm along cam0's x, slightly rotated; the simulated IMU (body = IMU frame,
   as in EuRoC); ``state_groundtruth_estimate0`` = world_from_body at 200 Hz.
 * :func:`make_kitti` — a KITTI odometry folder of the room alone, a rectified pinhole stereo
-  pair flying a 10.05 m circle (radius 1.6 m, 1.55 m above the floor, looking along the
-  path): the simulated room is 5 × 4 m, so the 10 m path is a closed loop inside it.
+  pair flying one lap of a circle of radius 1.6 m, 1.55 m above the floor (10.04 m of path
+  over 40 frames): the simulated room is 5 × 4 m, so the 10 m path is a closed loop inside
+  it. The cameras look along the path (``forward``, KITTI-like) or across the room through
+  the circle's centre (``inward``: the whole room stays in view, 1.5–4 m away).
 """
 
 from __future__ import annotations
@@ -281,15 +283,18 @@ class KittiDataset:
 
 
 def circle_poses(n: int, radius: float = 1.6, center: tuple[float, float] = (2.5, 2.0),
-                 height: float = 1.55, pitch_deg: float = 8.0) -> NDArray[np.float64]:
-    """(n, 4, 4) world_from_cam poses on a circle, looking along the path (forward, pitched
-    down by ``pitch_deg``): one full lap, the last frame back at the first one's pose."""
+                 height: float = 1.55, pitch_deg: float = 8.0, look: str = "forward"
+                 ) -> NDArray[np.float64]:
+    """(n, 4, 4) world_from_cam poses on a circle, one full lap (the last frame back at the
+    first one's pose), pitched down by ``pitch_deg``, looking along the path (``forward``) or
+    across the room through the circle's centre (``inward``)."""
     out = np.zeros((n, 4, 4))
     pitch = np.radians(pitch_deg)
     for i in range(n):
         a = 2 * np.pi * i / (n - 1)
         pos = np.array([center[0] + radius * np.cos(a), center[1] + radius * np.sin(a), height])
-        fwd = np.array([-np.sin(a), np.cos(a), 0.0])
+        fwd = (np.array([-np.sin(a), np.cos(a), 0.0]) if look == "forward"
+               else np.array([-np.cos(a), -np.sin(a), 0.0]))
         z = np.cos(pitch) * fwd + np.array([0.0, 0.0, -np.sin(pitch)])
         x = np.cross(z, np.array([0.0, 0.0, 1.0]))
         x /= np.linalg.norm(x)
@@ -303,11 +308,11 @@ def circle_poses(n: int, radius: float = 1.6, center: tuple[float, float] = (2.5
 def make_kitti(root: Path, *, n: int = 40, width: int = 320, height: int = 96, fx: float = 150.0,
                baseline: float = 0.12, fps: float = 10.0, seed: int = 3, with_times: bool = True,
                with_poses: bool = True, names: tuple[str, str] = ("image_0", "image_1"),
-               noise_sigma: float = 0.0) -> KittiDataset:
+               noise_sigma: float = 0.0, look: str = "forward") -> KittiDataset:
     """Write a KITTI odometry sequence of the simulated room (see the module docstring)."""
     ep = Episode(SimConfig(seed=seed, seconds=1.0, fps=fps, width=64, height=64, workers=1))
     model = PinholeRadtan(width, height, fx, fx, (width - 1) / 2 + 0.7, (height - 1) / 2 - 0.4)
-    W = circle_poses(n)
+    W = circle_poses(n, look=look)
     right_from_left = Rigid3(np.eye(3), np.array([-baseline, 0.0, 0.0]))
     times = np.arange(n) / fps
 

@@ -12,7 +12,8 @@ not depend on how long the core's head, depth or hand stages take on a tiny epis
 ``motion`` its deviation from g, ``qc`` a gate on both with a threshold parameter. Two
 parameters exist for failure injection: ``brightness.hold_s`` keeps the stage running (while
 reporting progress) so a test can kill or cancel it; ``brightness.fail`` raises an
-``InputError`` or a ``QualityError``.
+``InputError`` or a ``QualityError``; ``brightness.transient_marker`` raises a
+``TransientError`` once (the marker file remembers it across processes).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from megovista_core.errors import InputError, QualityError
+from megovista_core.errors import InputError, QualityError, TransientError
 from megovista_core.ingest import SPEC as INGEST
 from megovista_core.pipeline import StageInputs, StageResult, StageSpec
 from megovista_core.progress import Progress
@@ -35,6 +36,7 @@ from megovista_core.recording.reader import Recording
 class BrightnessParams:
     hold_s: float = 0.0
     fail: str = ""  # "", "input" or "quality"
+    transient_marker: str = ""  # a path: the first run creates it and raises TransientError
 
 
 def brightness(params: BrightnessParams, inputs: StageInputs, workdir: Path, progress: Progress) -> StageResult:
@@ -44,6 +46,9 @@ def brightness(params: BrightnessParams, inputs: StageInputs, workdir: Path, pro
         for f in rec.iter_frames(cameras=["mid"]):
             rows.append((f.timestamp_ns, float(f.image("mid").mean())))
             progress(0.5 * len(rows) / rec.num_frames, "frames")
+    if params.transient_marker and not Path(params.transient_marker).exists():
+        Path(params.transient_marker).write_text("failed once")
+        raise TransientError("injected transient error")
     if params.fail == "input":
         raise InputError("injected input error", topic="/cam/mid", field="data", rule="test")
     if params.fail == "quality":

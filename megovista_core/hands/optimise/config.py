@@ -36,7 +36,7 @@ class TermWeights:
     smooth: float = 1.0
     wrootvel: float = 1.0
     wrootang: float = 1.0
-    fingervel: float = 1.0
+    fingervel: float = 1.5
     rom: float = 1.0
     bend: float = 1.0
     omega: float = 1.0
@@ -70,7 +70,7 @@ class TermScales:
     sdepth_huber: float = 2.5
     pose_rad: float = 0.25
     smooth_acc_m_s2: float = 1.5
-    smooth_angacc_rad_s2: float = 20.0
+    smooth_angacc_rad_s2: float = 10.0
     wrootvel_m_s: float = 1.0
     wrootvel_huber: float = 1.0
     wrootang_rad_s: float = 6.0
@@ -180,7 +180,11 @@ class SolverConfig:
             the largest scaled step) is below this.
         tolerance_grad: stop when the largest gradient component is below this.
         history_size: L-BFGS memory.
+        precondition: L-BFGS in variables preconditioned by the banded approximate Hessian
+            (otherwise merely scaled).
         lm_lambda: initial Levenberg–Marquardt damping (relative to the diagonal).
+        warm_smooth_s: Gaussian σ (seconds) of the temporal smoothing of the warm start along
+            each track (0: the raw per-frame initialisation).
         shape_pass: estimate ``betas`` first on a subsample of frames (then hold them fixed).
         shape_pass_frames: most frames of that pass.
         shape_pass_iterations: L-BFGS iterations of that pass.
@@ -197,7 +201,9 @@ class SolverConfig:
     tolerance_change: float = 1e-9
     tolerance_grad: float = 1e-7
     history_size: int = 20
+    precondition: bool = True
     lm_lambda: float = 1e-3
+    warm_smooth_s: float = 0.05
     shape_pass: bool = True
     shape_pass_frames: int = 240
     shape_pass_iterations: int = 100

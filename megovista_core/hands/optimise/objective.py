@@ -19,10 +19,10 @@ import torch
 from torch import Tensor
 
 from megovista_core.hands.anatomy import rom_limits_rad
-from megovista_core.hands.mano_layer import HandLayer
+from megovista_core.hands.mano_layer import HandLayer, axis_angle_to_matrix
 from megovista_core.hands.optimise import terms
 from megovista_core.hands.optimise.config import OptimiseConfig
-from megovista_core.hands.optimise.torch_geometry import BEND_KIND, anatomy_axes
+from megovista_core.hands.optimise.torch_geometry import BEND_KIND, anatomy_axes, pose_to_anatomical
 
 SIDES = ("left", "right")
 NUM_VARS = 51  # orient 3 | pose 45 | transl 3
@@ -120,8 +120,7 @@ class SequenceObjective:
         self.cfg = config
         dtype = problem.x0.dtype
         self.dtype = dtype
-        axes = torch.stack([anatomy_axes(s, dtype) for s in SIDES])  # (2, 15, 3, 3)
-        self.slot_axes = axes[problem.side]  # (N, 15, 3, 3)
+        self.axes = [anatomy_axes(s, dtype) for s in SIDES]  # (15, 3, 3) each
         margin = np.radians(config.limits.rom_margin_deg)
         lim = torch.as_tensor(rom_limits_rad(), dtype=dtype)
         self.rom_lo, self.rom_hi = lim[..., 0] - margin, lim[..., 1] + margin
@@ -144,6 +143,13 @@ class SequenceObjective:
             out.append(self.layers[s](xs[:, 0:3], xs[:, 3:48], betas[s], xs[:, 48:51]).joints)
         if not out:
             return x.new_zeros((0, 21, 3))
+        return torch.cat(out, 0)
+
+    def anatomical(self, pose: Tensor) -> Tensor:
+        """(N, 15, 3) anatomical angles of every slot's finger pose (its hand's axes)."""
+        out = [pose_to_anatomical(pose[sl], self.axes[s]) for s, sl in self.p.side_slices()]
+        if not out:
+            return pose.new_zeros((0, 15, 3))
         return torch.cat(out, 0)
 
     # ------------------------------------------------------------------ residuals
@@ -179,31 +185,32 @@ class SequenceObjective:
         add("sdepth", terms.depth_residuals(wrist, p.cam_R, p.cam_t, p.range_m, p.range_weight,
                                             sc.sdepth_m, sc.sdepth_huber), slot)
         add("pose", terms.pose_residuals(pose, p.pose_init, p.pose_weight, sc.pose_rad), slot)
-        add("rom", terms.rom_residuals(pose, self.slot_axes, self.rom_lo, self.rom_hi,
-                                       sc.barrier_rad), slot)
+        anat = self.anatomical(pose)
+        add("rom", terms.rom_residuals(anat, self.rom_lo, self.rom_hi, sc.barrier_rad), slot)
         if w.bend > 0:
             bends = [terms.bend_residuals(J[sl], SIDES[s], self.flex_lo, self.flex_hi, self.lat_lo,
                                           self.lat_hi, sc.barrier_rad)
                      for s, sl in p.side_slices()]
             if bends:
                 add("bend", torch.cat(bends, 0), slot)
+        if p.pairs.shape[0] or p.triplets.shape[0]:
+            Rot = axis_angle_to_matrix(orient)
         if p.triplets.shape[0]:
             a, b, c = p.triplets[:, 0], p.triplets[:, 1], p.triplets[:, 2]
-            add("smooth", terms.smooth_residuals(wrist[a], wrist[b], wrist[c], orient[a], orient[b],
-                                                 orient[c], dt, sc.smooth_acc_m_s2,
-                                                 sc.smooth_angacc_rad_s2), p.triplets)
+            add("smooth", terms.smooth_residuals(wrist[a], wrist[b], wrist[c], Rot[a], Rot[b], Rot[c],
+                                                 dt, sc.smooth_acc_m_s2, sc.smooth_angacc_rad_s2),
+                p.triplets)
         if p.pairs.shape[0]:
             a, b = p.pairs[:, 0], p.pairs[:, 1]
             add("wrootvel", terms.root_velocity_residuals(wrist[a], wrist[b], dt, sc.wrootvel_m_s,
                                                           sc.wrootvel_huber), p.pairs)
-            add("wrootang", terms.root_angular_residuals(orient[a], orient[b], dt,
-                                                         sc.wrootang_rad_s, sc.wrootang_huber),
-                p.pairs)
+            add("wrootang", terms.root_angular_residuals(Rot[a], Rot[b], dt, sc.wrootang_rad_s,
+                                                         sc.wrootang_huber), p.pairs)
             add("fingervel", terms.finger_velocity_residuals(pose[a], pose[b], dt,
                                                              sc.fingervel_rad_s), p.pairs)
-            add("omega", terms.omega_residuals(pose[a], pose[b], orient[a], orient[b],
-                                               self.slot_axes[a], dt, L.finger_omega_max_rad_s,
-                                               L.root_omega_max_rad_s, sc.barrier_rad_s), p.pairs)
+            add("omega", terms.omega_residuals(anat[a], anat[b], Rot[a], Rot[b], dt,
+                                               L.finger_omega_max_rad_s, L.root_omega_max_rad_s,
+                                               sc.barrier_rad_s), p.pairs)
         if with_shape:
             present = torch.bincount(p.side, minlength=2) > 0
             r = terms.shape_residuals(betas, p.betas_init, sc.shape)[present]

@@ -99,8 +99,9 @@ def _rest_wrist(layer: HandLayer, betas: np.ndarray) -> np.ndarray:
 
 
 def _warm_start(init: HandInit, layer: HandLayer, R: np.ndarray, t: np.ndarray, track: np.ndarray,
-                betas: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """World-frame start values on every track frame (interpolated where the init is missing).
+                betas: np.ndarray, smooth_frames: float = 0.0) -> tuple[np.ndarray, np.ndarray, int]:
+    """World-frame start values on every track frame (interpolated where the init is missing,
+    then smoothed over ``smooth_frames`` (Gaussian σ, frames) along each track).
 
     Returns:
         (warm (T, 51), wrist_init_w (T, 3), tracks without any initialisation dropped from
@@ -140,7 +141,38 @@ def _warm_start(init: HandInit, layer: HandLayer, R: np.ndarray, t: np.ndarray, 
             R0, R1 = so3_exp(warm[f0, 0:3]), so3_exp(warm[f1, 0:3])
             warm[f, 0:3] = so3_log(R0 @ so3_exp(a * so3_log(R0.T @ R1)))
             warm[f, 3:] = (1 - a) * warm[f0, 3:] + a * warm[f1, 3:]
+    if smooth_frames > 0:
+        for k in range(int(track.max()) + 1 if (track >= 0).any() else 0):
+            frames = np.nonzero(track == k)[0]
+            warm[frames] = _smooth_track(warm[frames], ok[frames].astype(np.float64), smooth_frames)
     return warm, wrist_w, dropped
+
+
+def _smooth_track(x: np.ndarray, w: np.ndarray, sigma: float) -> np.ndarray:
+    """Weighted Gaussian smoothing of one track's start values (n, 51) over its frames.
+
+    Orientations are smoothed as sign-aligned quaternions, the rest linearly; frames without
+    an initialisation (weight 0) take their neighbours' weighted mean.
+    """
+    from megovista_core.geometry.so3 import matrix_to_quat_wxyz, quat_wxyz_to_matrix
+
+    n = len(x)
+    if n < 3 or w.sum() == 0:
+        return x
+    q = matrix_to_quat_wxyz(so3_exp(x[:, 0:3]))
+    for i in range(1, n):
+        if q[i] @ q[i - 1] < 0:
+            q[i] = -q[i]
+    half = int(np.ceil(3 * sigma))
+    kern = np.exp(-0.5 * (np.arange(-half, half + 1) / sigma) ** 2)
+    vals = np.concatenate([q, x[:, 3:]], 1)
+    num = np.stack([np.convolve(vals[:, j] * w, kern, mode="same") for j in range(vals.shape[1])], 1)
+    den = np.convolve(w, kern, mode="same")[:, None]
+    sm = np.where(den > 1e-9, num / np.maximum(den, 1e-9), vals)
+    out = x.copy()
+    out[:, 0:3] = so3_log(quat_wxyz_to_matrix(sm[:, :4]))
+    out[:, 3:] = sm[:, 4:]
+    return out
 
 
 def _chunks(T: int, size: int, overlap: int) -> list[tuple[int, int]]:
@@ -275,7 +307,8 @@ def _optimise(obs: SequenceObservations, init: dict[str, HandInit], world_from_r
     def warm_all() -> None:
         for s, h in enumerate(hands):
             h.warm, h.wrist_init_w, dropped = _warm_start(init[SIDES[s]], np_layers[SIDES[s]], R, t,
-                                                          h.track, betas[s])
+                                                          h.track, betas[s],
+                                                          sc.warm_smooth_s / dt)
             record.skipped_tracks += dropped
 
     warm_all()

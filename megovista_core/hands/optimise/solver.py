@@ -5,7 +5,9 @@ Both start from the problem's ``x0`` (the warm start), move only the free slots,
 ``max_iterations`` and return a :class:`SolveRecord` with the final cost of every term.
 
 * **L-BFGS** (``torch.optim.LBFGS``, strong-Wolfe line search) on the sum of squares, in
-  variables scaled to comparable units (5 cm, 0.1 rad), optionally with ``betas`` free.
+  variables preconditioned by a banded approximation of the Gauss–Newton Hessian
+  (:mod:`~megovista_core.hands.optimise.preconditioner`; or merely scaled to comparable units),
+  optionally with ``betas`` free.
 * **Gauss–Newton / LM**: every residual row depends on at most three consecutive slots of one
   hand, so the Jacobian is computed by forward-mode differentiation with three *colours*
   (frame mod 3) × 51 variables — 153 Jacobian-vector products, independent of the number of
@@ -26,6 +28,7 @@ from torch import Tensor
 
 from megovista_core.hands.optimise.config import SolverConfig
 from megovista_core.hands.optimise.objective import NUM_VARS, Residual, SequenceObjective
+from megovista_core.hands.optimise.preconditioner import BandedPreconditioner
 
 # Variable scales of the L-BFGS parameterisation: orient, pose (rad), transl (m).
 _SCALE = np.concatenate([np.full(3, 0.1), np.full(45, 0.1), np.full(3, 0.05)])
@@ -106,6 +109,12 @@ def solve_lbfgs(objective: SequenceObjective, config: SolverConfig, optimise_bet
         c0 = float(objective.cost(*assemble()))
     # The cost is normalised by its start value, so the tolerances are relative.
     norm = 1.0 / max(c0, 1e-300)
+    if config.precondition and len(free_idx):
+        step = BandedPreconditioner(p, objective.cfg, norm).as_function()
+
+        def assemble() -> tuple[Tensor, Tensor]:  # noqa: F811 - the preconditioned variables
+            x = x0.index_put((free_idx,), x0[free_idx] + step(z))
+            return x, p.betas + b
     max_iter = config.max_iterations if max_iterations is None else max_iterations
     opt = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter,
                             max_eval=max(config.max_evaluations, max_iter + 1),

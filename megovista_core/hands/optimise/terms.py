@@ -17,9 +17,7 @@ import torch
 from torch import Tensor
 
 from megovista_core.camera.kannala_brandt_torch import project
-from megovista_core.hands.optimise.torch_geometry import (bend_angles, huber_scale,
-                                                          pose_to_anatomical, relative_rotvec,
-                                                          safe_norm)
+from megovista_core.hands.optimise.torch_geometry import bend_angles, huber_scale, safe_norm, vee_log
 
 
 def cost(residuals: Tensor) -> Tensor:
@@ -100,22 +98,22 @@ def pose_residuals(hand_pose: Tensor, pose_init: Tensor, weights: Tensor, sigma:
     return (hand_pose - pose_init) / sigma * torch.sqrt(weights)[:, None]
 
 
-def smooth_residuals(p_prev: Tensor, p: Tensor, p_next: Tensor, o_prev: Tensor, o: Tensor,
-                     o_next: Tensor, dt: float, sigma_acc: float, sigma_angacc: float) -> Tensor:
+def smooth_residuals(p_prev: Tensor, p: Tensor, p_next: Tensor, R_prev: Tensor, R: Tensor,
+                     R_next: Tensor, dt: float, sigma_acc: float, sigma_angacc: float) -> Tensor:
     """L_smooth: second-order smoothness of the root (wrist position and orientation).
 
     Args:
         p_prev, p, p_next: (Q, 3) wrist positions at t−1, t, t+1, metres.
-        o_prev, o, o_next: (Q, 3) root axis-angles at the same frames.
+        R_prev, R, R_next: (Q, 3, 3) root rotations at the same frames.
         dt: frame period, seconds.
         sigma_acc: m/s². sigma_angacc: rad/s².
 
     Returns:
-        (Q, 6): linear then angular acceleration residuals.
+        (Q, 6): linear acceleration, then the change of the body-frame angular step.
     """
     acc = (p_next - 2.0 * p + p_prev) / (dt * dt * sigma_acc)
-    w1 = relative_rotvec(o_prev, o)
-    w2 = relative_rotvec(o, o_next)
+    w1 = vee_log(R_prev.transpose(-1, -2) @ R)
+    w2 = vee_log(R.transpose(-1, -2) @ R_next)
     angacc = (w2 - w1) / (dt * dt * sigma_angacc)
     return torch.cat([acc, angacc], -1)
 
@@ -135,18 +133,18 @@ def root_velocity_residuals(p_a: Tensor, p_b: Tensor, dt: float, sigma: float,
     return v * huber_scale(safe_norm(v), huber)[:, None]
 
 
-def root_angular_residuals(o_a: Tensor, o_b: Tensor, dt: float, sigma: float,
+def root_angular_residuals(R_a: Tensor, R_b: Tensor, dt: float, sigma: float,
                            huber: float) -> Tensor:
     """L_wrootang: Huber on the root's angular velocity.
 
     Args:
-        o_a, o_b: (P, 3) root axis-angles at t, t+1.
+        R_a, R_b: (P, 3, 3) root rotations at t, t+1.
         dt: seconds. sigma: rad/s. huber: threshold in units of ``sigma``.
 
     Returns:
         (P, 3) residuals.
     """
-    w = relative_rotvec(o_a, o_b) / (dt * sigma)
+    w = vee_log(R_a.transpose(-1, -2) @ R_b) / (dt * sigma)
     return w * huber_scale(safe_norm(w), huber)[:, None]
 
 
@@ -167,19 +165,19 @@ def _barrier(x: Tensor, lo: Tensor, hi: Tensor, softness: float) -> Tensor:
     return (torch.relu(lo - x) + torch.relu(x - hi)) / softness
 
 
-def rom_residuals(hand_pose: Tensor, axes: Tensor, lo: Tensor, hi: Tensor,
-                  softness: float) -> Tensor:
+def rom_residuals(angles: Tensor, lo: Tensor, hi: Tensor, softness: float) -> Tensor:
     """L_rom: per-joint range of motion on the anatomical angles (parameter space).
 
     Args:
-        hand_pose: (N, 45) axis-angle. axes: (15, 3, 3) or (N, 15, 3, 3) anatomical axes.
-        lo, hi: (15, 3) or (N, 15, 3) limits, radians.
+        angles: (N, 15, 3) anatomical angles of ``hand_pose``
+            (:func:`~megovista_core.hands.optimise.torch_geometry.pose_to_anatomical`).
+        lo, hi: (15, 3) limits, radians.
         softness: radians.
 
     Returns:
         (N, 15, 3) residuals (0 inside the range).
     """
-    return _barrier(pose_to_anatomical(hand_pose, axes), lo, hi, softness)
+    return _barrier(angles, lo, hi, softness)
 
 
 def bend_residuals(joints: Tensor, side: str, flex_lo: Tensor, flex_hi: Tensor, lat_lo: Tensor,
@@ -201,23 +199,23 @@ def bend_residuals(joints: Tensor, side: str, flex_lo: Tensor, flex_hi: Tensor, 
                         _barrier(lat, lat_lo, lat_hi, softness)], -1)
 
 
-def omega_residuals(pose_a: Tensor, pose_b: Tensor, o_a: Tensor, o_b: Tensor, axes: Tensor,
-                    dt: float, finger_max: float, root_max: float, softness: float) -> Tensor:
+def omega_residuals(angles_a: Tensor, angles_b: Tensor, R_a: Tensor, R_b: Tensor, dt: float,
+                    finger_max: float, root_max: float, softness: float) -> Tensor:
     """L_omega: angular-velocity bounds of the finger joints and the root.
 
     Finger joints: each anatomical angle's rate; the root: the norm of its angular velocity.
 
     Args:
-        pose_a, pose_b: (P, 45) at t, t+1. o_a, o_b: (P, 3) root axis-angles.
-        axes: (15, 3, 3) or (P, 15, 3, 3) anatomical axes.
+        angles_a, angles_b: (P, 15, 3) anatomical angles at t, t+1.
+        R_a, R_b: (P, 3, 3) root rotations at t, t+1.
         dt: seconds. finger_max, root_max: bounds, rad/s. softness: rad/s.
 
     Returns:
         (P, 46) residuals (45 finger rates, then the root), 0 within the bounds.
     """
-    rate = (pose_to_anatomical(pose_b, axes) - pose_to_anatomical(pose_a, axes)).flatten(1) / dt
+    rate = (angles_b - angles_a).flatten(1) / dt
     fingers = torch.relu(rate.abs() - finger_max) / softness
-    w = safe_norm(relative_rotvec(o_a, o_b)) / dt
+    w = safe_norm(vee_log(R_a.transpose(-1, -2) @ R_b)) / dt
     root = torch.relu(w - root_max) / softness
     return torch.cat([fingers, root[:, None]], -1)
 

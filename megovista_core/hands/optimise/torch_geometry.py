@@ -126,11 +126,14 @@ def bend_angles(joints: Tensor, side: str) -> tuple[Tensor, Tensor]:
     F = palm_frame(joints, side)  # (..., 3, 3)
     palm_dir = -F[..., :, 2]  # towards the palm
     thumb_dir = F @ torch.as_tensor(THUMB_NORMAL_CANONICAL, dtype=joints.dtype)
-    flex, lat = [], []
-    for chain, towards, first in ((c, palm_dir, 0) for c in FINGER_CHAINS):
-        _chain_angles(joints[..., chain, :], towards, first, (0, 1, 2), flex, lat)
-    _chain_angles(joints[..., THUMB_CHAIN, :], thumb_dir, 1, (1, 2), flex, lat)
-    return torch.stack(flex, -1), torch.stack(lat, -1)
+    # The four fingers at once: chains (..., 4, 5, 3), flexion axes from the metacarpals.
+    fingers = joints[..., torch.as_tensor(FINGER_CHAINS), :]
+    f_flex, f_lat = _chain_angles(fingers, palm_dir[..., None, :], 0, (0, 1, 2))  # (..., 4, 3)
+    thumb = joints[..., torch.as_tensor(THUMB_CHAIN), :]
+    t_flex, t_lat = _chain_angles(thumb, thumb_dir, 1, (1, 2))  # (..., 2)
+    flex = torch.cat([f_flex.flatten(-2), t_flex], -1)
+    lat = torch.cat([f_lat.flatten(-2), t_lat], -1)
+    return flex, lat
 
 
 # Kind of each entry of :func:`bend_angles`: "mcp" (a finger MCP), "hinge" (PIP, DIP, thumb
@@ -138,22 +141,26 @@ def bend_angles(joints: Tensor, side: str) -> tuple[Tensor, Tensor]:
 BEND_KIND = ["mcp", "hinge", "hinge"] * 4 + ["hinge", "hinge"]
 
 
-def _chain_angles(p: Tensor, towards: Tensor, first: int, joints_at: tuple[int, ...],
-                  flex: list[Tensor], lat: list[Tensor]) -> None:
-    """Append the angles between bones k and k+1 of one chain (``p``: (..., 5, 3)) for k in
-    ``joints_at``; the flexion axis comes from bone ``first``."""
-    bones = p[..., 1:, :] - p[..., :-1, :]
-    f0 = _unit(torch.cross(_unit(bones[..., first, :]), towards, dim=-1))
-    for k in joints_at:
-        e1 = _unit(bones[..., k, :])
-        f = _unit(f0 - e1 * (f0 * e1).sum(-1, keepdim=True))
-        e2 = torch.cross(f, e1, dim=-1)
-        b = bones[..., k + 1, :]
-        x = (b * e1).sum(-1)
-        y = (b * e2).sum(-1)
-        z = (b * f).sum(-1)
-        flex.append(torch.atan2(y, x))
-        lat.append(torch.atan2(z, torch.sqrt(x * x + y * y + 1e-18)))
+def _chain_angles(p: Tensor, towards: Tensor, first: int,
+                  joints_at: tuple[int, ...]) -> tuple[Tensor, Tensor]:
+    """Angles between bones k and k+1 of chains ``p`` (..., 5, 3) for k in ``joints_at``; the
+    flexion axis comes from bone ``first`` crossed with ``towards`` (..., 3).
+
+    Returns:
+        (flexion, lateral): (..., len(joints_at)) radians.
+    """
+    bones = p[..., 1:, :] - p[..., :-1, :]  # (..., 4, 3)
+    f0 = _unit(torch.cross(_unit(bones[..., first, :]), towards.expand_as(bones[..., first, :]),
+                           dim=-1))
+    k = list(joints_at)
+    e1 = _unit(bones[..., k, :])  # (..., K, 3)
+    f = _unit(f0[..., None, :] - e1 * (f0[..., None, :] * e1).sum(-1, keepdim=True))
+    e2 = torch.cross(f, e1, dim=-1)
+    b = bones[..., [i + 1 for i in k], :]
+    x = (b * e1).sum(-1)
+    y = (b * e2).sum(-1)
+    z = (b * f).sum(-1)
+    return torch.atan2(y, x), torch.atan2(z, torch.sqrt(x * x + y * y + 1e-18))
 
 
 def huber_scale(norm: Tensor, delta: float) -> Tensor:

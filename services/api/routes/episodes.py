@@ -112,7 +112,9 @@ def list_episodes(ctx: CtxDep, p: Reader,
         q = q.where(Episode.created_at < _naive(until))
     with ctx.db.session() as s:
         if gate:
-            failing = {r.episode_id for r in s.scalars(select(QcResult)) if gate in (r.failing_gates or [])}
+            failing = {r.episode_id for r in s.scalars(
+                select(QcResult).join(Episode, Episode.id == QcResult.episode_id)
+                .where(Episode.project == p.project)) if gate in (r.failing_gates or [])}
             q = q.where(Episode.id.in_(failing or {""}))
         total = s.scalar(select(func.count()).select_from(q.subquery()))
         rows = list(s.scalars(q.order_by(Episode.created_at.desc()).limit(limit).offset(offset)))

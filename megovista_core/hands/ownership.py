@@ -1,0 +1,229 @@
+"""Ownership — the wearer's hand or someone else's — decided by the pipeline from geometry.
+
+Each detection gets cues (:class:`OwnershipCues`) from where it sits and how its arm runs
+relative to the head-worn MID camera:
+
+* **reach** — the wrist's range from the MID camera centre: from a depth provider (the depth
+  stage's metric wrist range) when given, else from the hand's apparent size (palm PnP
+  against the metric hand model, :mod:`megovista_core.hands.palm_pose`). A wearer's hands
+  stay within arm's reach of the head (0.25–0.6 m); another person's are further (0.8–1.5 m
+  across a table);
+* **entry from below** — the wrist ray's component along the wearer's "down" in the MID
+  frame: the wearer's hands come into view from the lower field;
+* **forearm direction** — in the image, the forearm leaves the hand on the side opposite
+  the fingers (wrist minus the knuckles' centroid); a wearer's forearm runs towards the
+  wearer's own shoulder (projected from its position in the MID frame), another person's
+  away from it;
+* an ego-aware detector's ``wearer_prob``, when its backend gives one.
+
+They combine into a per-detection log-odds :func:`wearer_log_odds` (hand-set weights,
+documented in :class:`OwnershipParams`); :func:`decide_track_owner` then decides per track
+with a two-state Viterbi pass (a switch costs ``switch_cost``), so a bystander's hand that
+comes close to, or touches, the wearer's keeps the owner its track had on the way in. A
+learned classifier (:class:`OnnxOwnershipClassifier`) can replace the hand-set combination:
+it maps the same cue vector to a probability.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from megovista_core.camera.kannala_brandt import KannalaBrandt
+from megovista_core.errors import InputError
+from megovista_core.hands.detections import HandDetection
+from megovista_core.hands.palm_pose import PALM_JOINTS, palm_poses
+from megovista_core.hands.skeleton import rest_hand
+
+Array = NDArray[np.float64]
+# (frame index, detection) -> (wrist range m, confidence in (0, 1]) or None.
+WristRangeProvider = Callable[[int, HandDetection], "tuple[float, float] | None"]
+CUE_NAMES = ("range_m", "down", "forearm_cos", "detector_logit", "size_px")
+
+
+@dataclass(frozen=True)
+class OwnershipParams:
+    """Weights and geometry of the wearer score (log-odds units).
+
+    Attributes:
+        reach_split_m: range where the reach cue is neutral (between the wearer's 0.6 m and a
+            bystander's 0.8 m).
+        reach_scale_m: range change per unit of log-odds.
+        reach_clip: the reach cue's largest magnitude.
+        w_down: weight of the lower-field cue (the wrist ray's ``down`` component − ``down_offset``).
+        down_offset: neutral value of that component.
+        w_forearm: weight of the forearm-direction cosine.
+        w_detector: weight of an ego-aware detector's logit.
+        bias: constant term.
+        down_mid: the wearer's "down" in the MID frame (unit; MID pitched ~30° down).
+        shoulders_mid: the wearer's shoulders in the MID frame, metres (left, right).
+        switch_cost: log-odds a track pays to change owner (Viterbi).
+        frame_clip: per-frame log-odds are clipped to ±this before the track decision.
+    """
+
+    reach_split_m: float = 0.70
+    reach_scale_m: float = 0.06
+    reach_clip: float = 4.0
+    w_down: float = 2.0
+    down_offset: float = 0.0
+    w_forearm: float = 1.5
+    w_detector: float = 1.0
+    bias: float = 0.0
+    down_mid: tuple[float, float, float] = (0.0, 0.866, 0.5)
+    shoulders_mid: tuple[tuple[float, float, float], tuple[float, float, float]] = (
+        (-0.19, 0.23, 0.04), (0.19, 0.23, 0.04))
+    switch_cost: float = 10.0
+    frame_clip: float = 5.0
+
+
+@dataclass
+class OwnershipCues:
+    """Cues of N detections (see the module docstring).
+
+    Attributes:
+        range_m: (N,) wrist range, metres (NaN: unknown).
+        range_from_depth: (N,) the range came from the depth provider.
+        down: (N,) wrist ray · down_mid.
+        forearm_cos: (N,) cosine between the hand's image forearm direction and the direction
+            towards the nearer of the wearer's projected shoulders (0 when undefined).
+        detector_logit: (N,) logit of the detector's ``wearer_prob`` (0 when absent).
+        size_px: (N,) keypoint spread, pixels.
+    """
+
+    range_m: Array
+    range_from_depth: NDArray[np.bool_]
+    down: Array
+    forearm_cos: Array
+    detector_logit: Array
+    size_px: Array
+
+    def matrix(self) -> NDArray[np.float32]:
+        """(N, 5) float32 feature matrix in :data:`CUE_NAMES` order (NaN range -> 0.7 m)."""
+        return np.stack([np.nan_to_num(self.range_m, nan=0.7), self.down, self.forearm_cos,
+                         self.detector_logit, self.size_px], 1).astype(np.float32)
+
+
+def _logit(p: float) -> float:
+    p = min(max(p, 1e-4), 1 - 1e-4)
+    return float(np.log(p / (1 - p)))
+
+
+def compute_cues(model: KannalaBrandt, dets: Sequence[HandDetection], frame_index: Sequence[int],
+                 params: OwnershipParams = OwnershipParams(),
+                 wrist_range: WristRangeProvider | None = None) -> OwnershipCues:
+    """Cues of a batch of detections.
+
+    Args:
+        model: the MID camera.
+        dets: the detections.
+        frame_index: (N,) MID frame index of each (for the range provider).
+        params: geometry.
+        wrist_range: optional metric range provider.
+    """
+    N = len(dets)
+    if N == 0:
+        z = np.zeros(0)
+        return OwnershipCues(z, np.zeros(0, bool), z, z, z, z)
+    kp = np.stack([d.keypoints for d in dets])
+    objs = [rest_hand(d.handedness)[PALM_JOINTS] - rest_hand(d.handedness)[0] for d in dets]
+    pp = palm_poses(model, kp, objs)
+    rng = pp.range_m.copy()
+    from_depth = np.zeros(N, bool)
+    if wrist_range is not None:
+        for i, (d, f) in enumerate(zip(dets, frame_index)):
+            got = wrist_range(int(f), d)
+            if got is not None and np.isfinite(got[0]) and got[0] > 0:
+                rng[i] = float(got[0])
+                from_depth[i] = True
+    rays, ok = model.unproject(kp[:, 0, :2])
+    down = np.where(ok, rays @ np.asarray(params.down_mid, float), 0.0)
+    # Forearm direction in the image: from the knuckles' centroid through the wrist.
+    knuckles = kp[:, [5, 9, 13, 17], :2].mean(1)
+    fa = kp[:, 0, :2] - knuckles
+    fa_n = np.linalg.norm(fa, axis=1)
+    best = np.full(N, -np.inf)
+    for S in params.shoulders_mid:
+        s_uv, s_ok = model.project(np.asarray(S, float))
+        to_s = s_uv[None] - kp[:, 0, :2]
+        n = np.linalg.norm(to_s, axis=1)
+        cos = np.sum(fa * to_s, 1) / np.maximum(fa_n * n, 1e-9)
+        best = np.maximum(best, np.where(s_ok & (n > 1e-6), cos, -np.inf))
+    forearm = np.where(np.isfinite(best) & (fa_n > 1.0), best, 0.0)
+    det_logit = np.array([_logit(d.wearer_prob) if d.wearer_prob is not None else 0.0 for d in dets])
+    size = np.linalg.norm(kp[:, :, :2].max(1) - kp[:, :, :2].min(1), axis=1)
+    return OwnershipCues(rng, from_depth, down, forearm, det_logit, size)
+
+
+def wearer_log_odds(cues: OwnershipCues, params: OwnershipParams = OwnershipParams()) -> Array:
+    """(N,) hand-set wearer log-odds of each detection (positive: the wearer's)."""
+    r = np.nan_to_num(cues.range_m, nan=params.reach_split_m)
+    reach = np.clip((params.reach_split_m - r) / params.reach_scale_m, -params.reach_clip, params.reach_clip)
+    return (params.bias + reach + params.w_down * (cues.down - params.down_offset)
+            + params.w_forearm * cues.forearm_cos + params.w_detector * cues.detector_logit)
+
+
+class OnnxOwnershipClassifier:
+    """A learned ownership classifier (ONNX): input ``(N, 5)`` float32 cues in
+    :data:`CUE_NAMES` order, first output ``(N,)`` or ``(N, 1)`` wearer probability.
+
+    Raises:
+        InputError: a missing or unloadable model, or a wrong output shape.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        from megovista_core.hands.backend_onnx import open_session
+
+        self.path = Path(path)
+        self.session = open_session(path)
+        self.input_name = self.session.get_inputs()[0].name
+
+    def log_odds(self, cues: OwnershipCues) -> Array:
+        x = cues.matrix()
+        if len(x) == 0:
+            return np.zeros(0)
+        p = np.asarray(self.session.run(None, {self.input_name: x})[0], dtype=np.float64).reshape(-1)
+        if p.shape != (len(x),):
+            raise InputError(f"{self.path}: ownership output has {p.size} values for {len(x)} hands",
+                             topic=str(self.path), rule="output (N,) or (N, 1) wearer probability")
+        p = np.clip(p, 1e-4, 1 - 1e-4)
+        return np.log(p / (1 - p))
+
+
+def decide_track_owner(log_odds: Array, switch_cost: float, clip: float) -> NDArray[np.bool_]:
+    """Two-state Viterbi over one track's frames (in time order).
+
+    Args:
+        log_odds: (T,) per-frame wearer log-odds.
+        switch_cost: cost of changing owner between consecutive frames.
+        clip: per-frame evidence is clipped to ±clip.
+
+    Returns:
+        (T,) True where the track is the wearer's.
+    """
+    x = np.clip(np.asarray(log_odds, dtype=np.float64), -clip, clip)
+    T = len(x)
+    if T == 0:
+        return np.zeros(0, bool)
+    # Costs: state 1 (wearer) pays max(0, -x)·…; use the symmetric form -x/2 vs +x/2.
+    cost = np.stack([0.5 * x, -0.5 * x], 1)          # state 0 = other, 1 = wearer
+    acc = cost[0].copy()
+    back = np.zeros((T, 2), dtype=np.int64)
+    for t in range(1, T):
+        stay = acc
+        swap = acc[::-1] + switch_cost
+        back[t] = np.where(stay <= swap, [0, 1], [1, 0])
+        acc = np.minimum(stay, swap) + cost[t]
+    s = int(np.argmin(acc))
+    out = np.zeros(T, dtype=np.int64)
+    for t in range(T - 1, -1, -1):
+        out[t] = s
+        s = int(back[t, s])
+    return out.astype(bool)
+
+
+__all__ = ["CUE_NAMES", "OnnxOwnershipClassifier", "OwnershipCues", "OwnershipParams",
+           "WristRangeProvider", "compute_cues", "decide_track_owner", "wearer_log_odds"]

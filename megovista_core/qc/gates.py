@@ -1,0 +1,285 @@
+"""The QC worker's gates (DESIGN 6): what must hold before labels are published.
+
+* **frozen fingers** — finger speed relative to the wrist below 0.02 mm/frame over a 1 s
+  window while the hand is present (the audit's frozen signature,
+  :func:`megovista_core.eval.audit.frozen_frames`, run on the labels);
+* **solver spikes** — an out-and-back jump (:func:`megovista_core.eval.audit.spike_frames`) or
+  a frame whose optimiser residual exceeds 6× the episode median;
+* **fitted scale** — the metric gauge checked by independent routes: the IMU's acceleration
+  against the visual trajectory's (:mod:`megovista_core.qc.imu_scale`) and the head stage's
+  stereo seed against its map; fails at ``|s − 1| > 0.02``;
+* **coverage** — the fraction of frames with a head pose and, per hand, with a confident
+  observation.
+
+Every gate returns a :class:`GateResult` whose ``detail`` names the failing frames (index
+ranges and timestamps) and the values behind the verdict. Thresholds are parameters.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from megovista_core.eval.audit import AuditParams, frozen_frames, spike_frames
+from megovista_core.labels.hands_table import HandsTable
+from megovista_core.qc.imu_scale import ScaleEstimate
+
+BoolArray = NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class QcParams:
+    """Gate thresholds (DESIGN 6 defaults).
+
+    Attributes:
+        frozen_speed_mm_per_frame: finger speed (relative to the wrist) below which a window
+            is frozen.
+        frozen_window_s: the window, seconds.
+        max_frozen_frames: frozen frames tolerated (per episode, all hands).
+        spike_factor: a step is large above this multiple of the joint's median step.
+        spike_angle_deg: an out-and-back jump turns by more than this.
+        residual_factor: a frame's optimiser residual above this multiple of the episode
+            median is a spike.
+        max_spike_frames: spike frames tolerated.
+        max_scale_error: the fitted-scale gate fails at ``|s − 1|`` above this.
+        min_head_coverage: fewest frames with a head pose (fraction).
+        min_hand_coverage: fewest frames with a confident observation, per hand (fraction).
+        max_listed_ranges: frame ranges listed in a gate's detail (the count is always given).
+    """
+
+    frozen_speed_mm_per_frame: float = 0.02
+    frozen_window_s: float = 1.0
+    max_frozen_frames: int = 0
+    spike_factor: float = 6.0
+    spike_angle_deg: float = 120.0
+    residual_factor: float = 6.0
+    max_spike_frames: int = 0
+    max_scale_error: float = 0.02
+    min_head_coverage: float = 0.95
+    min_hand_coverage: float = 0.5
+    max_listed_ranges: int = 20
+
+    def audit_params(self) -> AuditParams:
+        return AuditParams(frozen_speed_mm_per_frame=self.frozen_speed_mm_per_frame,
+                           frozen_window_s=self.frozen_window_s, spike_factor=self.spike_factor,
+                           spike_angle_deg=self.spike_angle_deg)
+
+
+@dataclass
+class GateResult:
+    """One gate's verdict (an entry of ``qc.json``'s ``gates``).
+
+    Attributes:
+        name: gate name.
+        value: the measured value the threshold applies to.
+        threshold: the threshold.
+        passed: the verdict.
+        detail: JSON-ready: failing frames and the values behind the verdict.
+    """
+
+    name: str
+    value: float | None
+    threshold: float
+    passed: bool
+    detail: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        v = self.value
+        if v is not None and not np.isfinite(v):
+            v = None
+        return {"name": self.name, "value": None if v is None else round(float(v), 6),
+                "threshold": float(self.threshold), "passed": bool(self.passed),
+                "detail": self.detail}
+
+
+def frame_ranges(mask: BoolArray, timestamps_ns: NDArray[np.int64] | None = None,
+                 limit: int | None = None) -> list[dict[str, list[int]]]:
+    """Runs of True frames as ``{"frames": [first, last], "timestamps_ns": [t_first, t_last]}``.
+
+    Args:
+        mask: (T,) bool.
+        timestamps_ns: (T,) timestamps (omitted from the output if None).
+        limit: list at most this many runs (the first ones).
+    """
+    m = np.asarray(mask, bool)
+    if not m.any():
+        return []
+    d = np.diff(np.concatenate([[0], m.astype(np.int8), [0]]))
+    starts, stops = np.nonzero(d == 1)[0], np.nonzero(d == -1)[0] - 1
+    out = []
+    for a, b in list(zip(starts, stops))[:limit]:
+        r: dict[str, list[int]] = {"frames": [int(a), int(b)]}
+        if timestamps_ns is not None:
+            r["timestamps_ns"] = [int(timestamps_ns[a]), int(timestamps_ns[b])]
+        out.append(r)
+    return out
+
+
+def _finger_speed_mm(joints: np.ndarray, present: BoolArray) -> np.ndarray:
+    """(T,) mean finger speed relative to the wrist of the step into each frame, mm/frame
+    (NaN where the step is not between two present frames)."""
+    rel = joints[:, 1:] - joints[:, :1]
+    sp = np.full(len(joints), np.nan)
+    if len(joints) > 1:
+        d = np.linalg.norm(rel[1:] - rel[:-1], axis=2).mean(1) * 1e3
+        ok = present[1:] & present[:-1]
+        sp[1:] = np.where(ok, d, np.nan)
+    return sp
+
+
+def frozen_fingers_gate(hands: HandsTable, params: QcParams = QcParams()) -> GateResult:
+    """Frozen fingers on the labels (any frame space; speeds are relative to the wrist).
+
+    Args:
+        hands: the label hand table (``left``, ``right``), joints in metres.
+        params: thresholds.
+
+    Returns:
+        value: frozen frames over all hands; threshold: ``max_frozen_frames``.
+    """
+    ap = params.audit_params()
+    detail: dict[str, Any] = {"speed_threshold_mm_per_frame": params.frozen_speed_mm_per_frame,
+                              "window_s": params.frozen_window_s, "hands": {}}
+    total = 0
+    for side in sorted(hands):
+        tr = hands[side]
+        present = tr.present & np.isfinite(tr.joints).all(axis=(1, 2))
+        tr_ok = type(tr)(tr.timestamps_ns, present, np.nan_to_num(tr.joints), tr.confidence)
+        fz = frozen_frames(tr_ok, ap) if len(tr_ok) else np.zeros(0, bool)
+        n = int(fz.sum())
+        total += n
+        sp = _finger_speed_mm(tr_ok.joints, present)
+        ranges = frame_ranges(fz, tr.timestamps_ns, params.max_listed_ranges)
+        for r in ranges:
+            a, b = r["frames"]
+            seg = sp[a + 1:b + 1]
+            r["mean_finger_speed_mm_per_frame"] = (round(float(np.nanmean(seg)), 5)
+                                                   if np.isfinite(seg).any() else None)
+        detail["hands"][side] = {"frozen_frames": n, "ranges": ranges,
+                                 "median_finger_speed_mm_per_frame":
+                                     (round(float(np.nanmedian(sp)), 5) if np.isfinite(sp).any() else None)}
+    return GateResult("frozen_fingers", float(total), float(params.max_frozen_frames),
+                      total <= params.max_frozen_frames, detail)
+
+
+def solver_spikes_gate(hands: HandsTable, residuals: dict[str, np.ndarray] | None = None,
+                       params: QcParams = QcParams()) -> GateResult:
+    """Out-and-back jumps in the labels, and frames whose optimiser residual is an outlier.
+
+    Args:
+        hands: the label hand table (world frame), joints in metres.
+        residuals: side -> (T,) per-frame optimiser residuals on the same frames (NaN where
+            none), e.g. :attr:`megovista_core.hands.optimise.result.HandSequence.residual`.
+        params: thresholds.
+
+    Returns:
+        value: spike frames over all hands; threshold: ``max_spike_frames``.
+    """
+    ap = params.audit_params()
+    detail: dict[str, Any] = {"spike_factor": params.spike_factor,
+                              "spike_angle_deg": params.spike_angle_deg,
+                              "residual_factor": params.residual_factor, "hands": {}}
+    total = 0
+    for side in sorted(hands):
+        tr = hands[side]
+        present = tr.present & np.isfinite(tr.joints).all(axis=(1, 2))
+        tr_ok = type(tr)(tr.timestamps_ns, present, np.nan_to_num(tr.joints), tr.confidence)
+        jump = spike_frames(tr_ok, ap) & present if len(tr_ok) else np.zeros(0, bool)
+        res_flag = np.zeros(len(tr), bool)
+        info: dict[str, Any] = {}
+        if residuals is not None and side in residuals:
+            r = np.asarray(residuals[side], dtype=np.float64)
+            if r.shape != (len(tr),):
+                raise ValueError(f"{side} residuals have shape {r.shape}, expected ({len(tr)},)")
+            ok = np.isfinite(r) & present
+            if ok.any():
+                med = float(np.median(r[ok]))
+                res_flag = ok & (r > params.residual_factor * med)
+                info = {"residual_median": round(med, 6),
+                        "residual_max_ratio": round(float(np.max(r[ok]) / med), 4) if med > 0 else None}
+        flagged = jump | res_flag
+        n = int(flagged.sum())
+        total += n
+        detail["hands"][side] = {"spike_frames": n, "out_and_back": frame_ranges(jump, tr.timestamps_ns, params.max_listed_ranges),
+                                 "residual": frame_ranges(res_flag, tr.timestamps_ns, params.max_listed_ranges),
+                                 **info}
+    return GateResult("solver_spikes", float(total), float(params.max_spike_frames),
+                      total <= params.max_spike_frames, detail)
+
+
+def fitted_scale_gate(imu: ScaleEstimate | None, seed_scale: float | None,
+                      params: QcParams = QcParams()) -> GateResult:
+    """The metric gauge by independent routes.
+
+    Args:
+        imu: the IMU route's estimate (:func:`megovista_core.qc.imu_scale.estimate_imu_scale`),
+            or None for a rig without an IMU.
+        seed_scale: the head stage's stereo seed scale against its map (its summary's
+            ``seed_scale``; ``s`` with the map ≈ s · seed), or None if not reported.
+        params: thresholds.
+
+    Returns:
+        value: the ``s`` of the conclusive route furthest from 1; threshold: ``max_scale_error``
+        (on ``|s − 1|``). With no conclusive route the gate fails: the scale is unverified.
+    """
+    routes: dict[str, Any] = {}
+    values: list[tuple[str, float]] = []
+    if imu is not None:
+        routes["imu"] = imu.to_dict()
+        if imu.conclusive:
+            values.append(("imu", float(imu.scale)))
+    else:
+        routes["imu"] = {"conclusive": False, "reason": "no IMU"}
+    if seed_scale is not None and np.isfinite(seed_scale) and seed_scale > 0:
+        routes["stereo_seed"] = {"scale": round(float(seed_scale), 6), "conclusive": True}
+        values.append(("stereo_seed", float(seed_scale)))
+    else:
+        routes["stereo_seed"] = {"conclusive": False, "reason": "not reported"}
+    detail: dict[str, Any] = {"routes": routes, "max_abs_error": params.max_scale_error}
+    if not values:
+        detail["reason"] = "no conclusive route: the metric scale is unverified"
+        return GateResult("fitted_scale", None, params.max_scale_error, False, detail)
+    name, s = max(values, key=lambda v: abs(v[1] - 1.0))
+    failing = [n for n, v in values if abs(v - 1.0) > params.max_scale_error]
+    detail["decisive_route"] = name
+    detail["failing_routes"] = failing
+    return GateResult("fitted_scale", s, params.max_scale_error, not failing, detail)
+
+
+def coverage_gates(timestamps_ns: NDArray[np.int64], has_head_pose: BoolArray,
+                   observed: dict[str, BoolArray], params: QcParams = QcParams()) -> list[GateResult]:
+    """Head-pose coverage and, per hand, the coverage of confident observations.
+
+    Args:
+        timestamps_ns: (T,) rig-frame timestamps.
+        has_head_pose: (T,) frames with a head pose.
+        observed: side -> (T,) frames with a confident observation of that hand
+            (:attr:`megovista_core.hands.optimise.result.HandSequence.observed`).
+        params: thresholds.
+
+    Returns:
+        ``coverage_head`` and ``coverage_{side}`` for each side given.
+    """
+    T = len(timestamps_ns)
+    out = []
+
+    def gate(name: str, mask: BoolArray, threshold: float, what: str) -> GateResult:
+        mask = np.asarray(mask, bool)
+        if mask.shape != (T,):
+            raise ValueError(f"{name}: mask has shape {mask.shape}, expected ({T},)")
+        frac = float(mask.mean()) if T else 0.0
+        missing = ~mask
+        return GateResult(name, frac, threshold, frac >= threshold,
+                          {"frames": T, "covered": int(mask.sum()), "what": what,
+                           "missing_frames": int(missing.sum()),
+                           "missing": frame_ranges(missing, timestamps_ns, params.max_listed_ranges)})
+
+    out.append(gate("coverage_head", has_head_pose, params.min_head_coverage,
+                    "frames with a head pose"))
+    for side in sorted(observed):
+        out.append(gate(f"coverage_{side}", observed[side], params.min_hand_coverage,
+                        f"frames with a confident observation of the {side} hand"))
+    return out
