@@ -190,9 +190,9 @@ class Renderer:
                 sel = np.flatnonzero(which)
                 if len(sel) == 0:
                     continue
+                # cv2.pyrDown keeps the even samples: level-l texel j sits at level-0 texel 2^l·j.
                 s = float(1 << lv)
-                samp = _remap_points(self.levels[lv], (u[sel] - (s - 1) / 2) / s,
-                                     (v[sel] - (s - 1) / 2) / s)
+                samp = _remap_points(self.levels[lv], u[sel] / s, v[sel] / s)
                 out[sel] += samp * w[sel, None]
         return out
 

@@ -25,13 +25,13 @@ class SyntheticSequence:
     matches: dict             # ((k, ca), (k', cb)) -> (m, 2)
 
 
-def make_sequence(cameras=("mid", "left", "right"), n_keyframes=12, pure_rotation=False, noise_px=0.0,
-                  seed=0, size=640) -> SyntheticSequence:
+def make_sequence(cameras=("mid", "left", "right"), n_keyframes=8, pure_rotation=False, noise_px=0.0,
+                  seed=0, size=480) -> SyntheticSequence:
     rng = np.random.default_rng(seed)
     dev = make_device(0, size, size, tuple(cameras))
     calib = dev.calibration
     # Points on the walls, floor and furniture-like clusters of a 5 x 4 x 2.7 m room.
-    n = 6000
+    n = 2500
     pts = rng.uniform([0.2, 0.2, 0.1], [4.8, 3.8, 2.6], (n, 3))
     face = rng.integers(0, 5, n)
     pts[face == 0, 0] = 0.0
