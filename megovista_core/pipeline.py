@@ -299,13 +299,19 @@ def run_local(recording: Path, root: Path, names: list[str] | tuple[str, ...], p
     return runs
 
 
-def publish_labels(runs: Mapping[str, StageRun], out: Path) -> Path:
+def publish_labels(runs: Mapping[str, StageRun], out: Path,
+                   graph: Mapping[str, StageSpec] | None = None) -> Path:
     """Copy the stages' published artifacts into the label folder and write its manifest.
+
+    Args:
+        runs: stage name -> its run.
+        out: the label folder.
+        graph: the stage specs (default: the registry).
 
     Returns:
         The path of ``out/manifest.json``.
     """
-    graph = stages()
+    graph = stages() if graph is None else graph
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     for name, run in runs.items():

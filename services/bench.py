@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import statistics
 import tempfile
 import time
@@ -168,6 +169,7 @@ def service_throughput(workers: int = 1, episodes: int = 8, idle_probes: int = 3
         dv.drop_postgres_database(PG_ADMIN, db_name)
         if weed is not None:
             weed.stop()
+        shutil.rmtree(tmp, ignore_errors=True)  # the recordings stay when cached elsewhere
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -26,8 +26,7 @@ from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
 from megovista_core.errors import InputError
-from megovista_core import __version__
-from megovista_core.pipeline import MANIFEST, StageRun as CoreStageRun, StageSpec, publish_labels, stages as registered_stages
+from megovista_core.pipeline import MANIFEST, StageRun as CoreStageRun, StageSpec, publish_labels
 from services import webhooks
 from services.context import ServiceContext
 from services.graph import QC_STAGE, RULE_QC_VERDICT
@@ -231,39 +230,9 @@ def publish(ctx: ServiceContext, episode_id: str, allowed_from: tuple[str, ...])
 
 
 def assemble_labels(specs: Mapping[str, StageSpec], runs: Mapping[str, CoreStageRun], out: Path) -> Path:
-    """The label folder (DESIGN 4.4) from local copies of the stages' artifacts.
-
-    With the core registry's stages this is :func:`megovista_core.pipeline.publish_labels`
-    itself; for another graph (``ServiceSettings.graph``) the same copy and manifest are made
-    with that graph's specs (``publish_labels`` reads only the registry).
-    """
-    registry = registered_stages()
-    if all(registry.get(n) is specs[n] for n in runs):
-        return publish_labels(runs, out)
-    out.mkdir(parents=True, exist_ok=True)
-    for name, run in runs.items():
-        for src_rel, dst_rel in specs[name].publishes:
-            src, dst = run.folder / src_rel, out / dst_rel
-            if not src.exists():
-                continue
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            if src.is_dir():
-                shutil.rmtree(dst, ignore_errors=True)
-                shutil.copytree(src, dst)
-            else:
-                shutil.copy2(src, dst)
-    inputs: dict[str, str] = {}
-    for r in runs.values():
-        inputs.update(r.manifest.get("input_sha256", {}))
-    manifest = {"software": {"name": "megovista", "version": __version__}, "input_sha256": inputs,
-                "stages": {n: {"input_hash": r.input_hash, "reused": r.skipped,
-                               "wall_time_s": r.manifest.get("wall_time_s"),
-                               "peak_rss_bytes": r.manifest.get("peak_rss_bytes"),
-                               "params": r.manifest.get("params"), "summary": r.manifest.get("summary")}
-                           for n, r in runs.items()}}
-    path = out / MANIFEST
-    path.write_text(json.dumps(manifest, indent=2) + "\n")
-    return path
+    """The label folder (DESIGN 4.4) from local copies of the stages' artifacts, by the
+    plan's own specs (the registry's, or ``ServiceSettings.graph``'s)."""
+    return publish_labels(runs, out, graph=specs)
 
 
 def _scratch(ctx: ServiceContext) -> Path:

@@ -6,7 +6,6 @@ import copy
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from megovista_core.eval.audit import (FINGERTIPS, AuditParams, FingertipMarkers, audit_hand,
                                        frozen_frames, spike_frames)

@@ -12,7 +12,7 @@ from megovista_core.cli import main
 from megovista_core.errors import QualityError
 from megovista_core.eval.handeye import handeye, handeye_from_folders, solve_ax_xb
 from megovista_core.geometry.se3 import Rigid3, compose_poses, invert_poses
-from megovista_core.geometry.so3 import angle_between, so3_exp, so3_log
+from megovista_core.geometry.so3 import angle_between, so3_exp
 from megovista_core.labels.trajectory import PoseTrajectory, write_tum
 
 from eval_synth import Episode, random_rigid

@@ -14,7 +14,7 @@ from megovista_core.eval.hands import (REST_HAND_RIGHT_MM, jitter_values, procru
 from megovista_core.eval.protocol import evaluate_labels
 from megovista_core.geometry.so3 import so3_exp
 from megovista_core.geometry.umeyama import umeyama
-from megovista_core.labels.hands_table import HandsTable, HandTrack
+from megovista_core.labels.hands_table import HandsTable
 
 from eval_synth import Episode
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from megovista_core.geometry.so3 import angle_between, chordal_mean
 from megovista_core.head.colmap_db import write_database

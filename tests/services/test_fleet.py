@@ -65,13 +65,10 @@ def fleet(pg_url: str, redis_broker: tuple[str, str], s3_endpoint: str,
         local.wait_ready(local.start_beat(), marker="beat: Starting")
         f.start_worker()
         yield f
-    finally:
-        logs = {p.name: p.log()[-2000:] for p in local.processes}
+    finally:  # the processes' logs stay in the fleet's temporary folder (pytest keeps the last runs)
         local.stop_all()
         ctx.close()
         dv.delete_bucket(s3_endpoint, bucket)
-        if logs and hasattr(f, "failed"):
-            print(logs)
 
 
 def _runs(f: Fleet, eid: str) -> dict[str, StageRun]:
