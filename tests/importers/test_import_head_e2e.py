@@ -22,7 +22,6 @@ from megovista_core.sim.episode import SimConfig
 
 from .synth import make_asl, make_kitti, radtan_pair
 
-pytestmark = pytest.mark.skip(reason="head stage not yet registered")
 
 
 def _process_and_eval(recording: Path, reference: Path, out: Path,
