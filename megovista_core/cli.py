@@ -83,6 +83,13 @@ def cmd_import(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(a: argparse.Namespace) -> int:
+    from megovista_core.bench import run_bench
+
+    run_bench(Path(a.out), quick=a.quick, with_baseline=not a.no_baseline)
+    return 0
+
+
 def cmd_demo(a: argparse.Namespace) -> int:
     from megovista_core.demo import run_demo
 
@@ -154,6 +161,12 @@ def build_parser() -> argparse.ArgumentParser:
     im.add_argument("--size", type=_size, help="WxH of every imported camera (default: the source's)")
     im.add_argument("--json", action="store_true", help="print the report as JSON")
     im.set_defaults(func=cmd_import)
+
+    b = sub.add_parser("bench", help="the paper-style tables and timings, side by side")
+    b.add_argument("--quick", action="store_true", help="a short version (small, short episodes)")
+    b.add_argument("--out", default="bench", help="episodes, labels and reports go here (cached)")
+    b.add_argument("--no-baseline", action="store_true", help="skip the monocular COLMAP baseline")
+    b.set_defaults(func=cmd_bench)
 
     d = sub.add_parser("demo", help="the main job on the embedded default (no servers)")
     d.add_argument("out", nargs="?", default="demo")

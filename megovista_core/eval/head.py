@@ -231,3 +231,32 @@ def head_report(est: PoseTrajectory, ref: PoseTrajectory,
     if int(keep.sum()) >= params.min_frames:
         steady = head_metrics(est.subset(keep), ref.subset(keep), params).to_dict()
     return {"full": full.to_dict(), "steady": steady}
+
+
+def sim3_metrics(est: PoseTrajectory, ref: PoseTrajectory, params: HeadParams = HeadParams()) -> dict[str, Any]:
+    """Scores of a trajectory known only up to a similarity (a monocular reconstruction).
+
+    The Umeyama Sim3 ``estimate ≈ s R reference + t`` on positions is fitted and removed:
+    ATE is the RMS position residual in the reference's metres (residual / s), rotation the
+    mean angle after ``R``, RPE@1s on the estimate rescaled by 1/s. The fitted scale is the
+    headline: it is arbitrary without a metric gauge.
+
+    Args:
+        est: ``world_from_rig`` at N timestamps (arbitrary gauge and scale).
+        ref: ``mocap_from_rig`` at the same timestamps.
+        params: thresholds.
+    """
+    if len(est) != len(ref) or not np.array_equal(est.timestamps_ns, ref.timestamps_ns):
+        raise ValueError("estimate and reference must share timestamps")
+    S = umeyama(ref.t, est.t, with_scale=True)
+    res = (est.t - S.apply(ref.t)) / S.s
+    rot = angle_between(est.R, np.broadcast_to(S.R, ref.R.shape) @ ref.R)
+    pairs = rpe_pairs(est.timestamps_ns, params.rpe_delta_s)
+    scaled = PoseTrajectory(est.timestamps_ns, est.R, est.t / S.s)
+    rpe_t = rpe_r = None
+    if len(pairs):
+        et, er = relative_errors(scaled, ref, pairs)
+        rpe_t, rpe_r = float(np.sqrt(np.mean(et**2))) * 1e3, float(np.degrees(np.mean(er)))
+    return {"n_frames": len(est), "ate_rmse_mm": float(np.sqrt(np.mean(np.sum(res**2, 1)))) * 1e3,
+            "rotation_deg": float(np.degrees(rot.mean())), "rpe1s_trans_mm": rpe_t,
+            "rpe1s_rot_deg": rpe_r, "rpe1s_pairs": int(len(pairs)), "fitted_scale": float(S.s)}

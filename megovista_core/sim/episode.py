@@ -153,9 +153,21 @@ class Episode:
 _WORKER: dict = {}
 
 
+def _die_with_parent() -> None:
+    """Linux: have the kernel terminate this worker when the process that spawned it dies."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def _init_worker(cfg: SimConfig) -> None:
     import numba
 
+    _die_with_parent()
     numba.set_num_threads(1)
     ep = Episode(cfg)
     _WORKER["episode"] = ep
