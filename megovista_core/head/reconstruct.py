@@ -93,6 +93,9 @@ def reconstruct_head(recording: Path, params: HeadParams, workdir: Path,
         InputError: the rig has fewer than two cameras.
         QualityError: the keyframes could not be mapped.
     """
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 1  # COLMAP's progress chatter off; warnings and errors stay
     times: dict[str, float] = {}
     t_all = time.perf_counter()
     workdir.mkdir(parents=True, exist_ok=True)

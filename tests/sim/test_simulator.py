@@ -11,14 +11,14 @@ import pytest
 from mcap.reader import make_reader
 
 from megovista_core.geometry.se3 import Rigid3
-from megovista_core.geometry.so3 import angle_between, so3_log
+from megovista_core.geometry.so3 import angle_between
 from megovista_core.hands.anatomy import pose_to_anatomical, rom_limits_rad
 from megovista_core.hands.mano_layer import builtin_hand_layer
 from megovista_core.labels.hands_table import read_hands_csv
 from megovista_core.labels.trajectory import read_tum
 from megovista_core.recording.reader import Recording
 from megovista_core.recording.validate import validate_recording
-from megovista_core.sim.episode import Episode, SimConfig
+from megovista_core.sim.episode import Episode
 from megovista_core.sim.imu import GRAVITY
 from megovista_core.sim.rig_model import make_device
 from tests.conftest import TINY
