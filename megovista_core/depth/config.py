@@ -32,8 +32,8 @@ class RoiParams:
             is taken (the fisheye's detail is already resolved; more only costs time).
         max_window_px: largest rectified window (disparity margins included).
         min_common_frac: least share of the box inside a pair's common view for that pair.
-        pairs: ``all`` (every pair that sees the box, fused) or ``best`` (the pair whose
-            common view holds most of it).
+        pairs: ``all`` (every pair that sees the box, fused) or ``best`` (one pair: the one
+            that sees most of the box, nearest its view's centre; about half the time).
     """
 
     range_min_m: float = 0.15
@@ -64,8 +64,8 @@ class DepthParams:
     """Parameters of the depth stage.
 
     Attributes:
-        matcher: ``sgbm`` (default) or ``onnx`` (needs the ``stereo_onnx`` user input);
-            with ``auto``, ``onnx`` when the input is given, else ``sgbm``.
+        matcher: ``auto`` (default: ``onnx`` when the user gave a ``stereo_onnx`` export,
+            else ``sgbm``), or ``sgbm`` / ``onnx`` forced (``onnx`` needs the export).
         keyframe_interval_s: dense depth every this many seconds (first frame included).
         half_fov_deg: half field of view of the rectified views (both axes), degrees.
         max_theta_deg: the fisheye lenses' usable half field of view, degrees.

@@ -16,7 +16,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from megovista_core.depth.config import DepthRig
-from megovista_core.depth.fusion import disparity_to_range, fuse_pairs, image_defect, sample_disparity
+from megovista_core.depth.fusion import (disparity_to_range, fuse_pairs, image_defect, obliquity_weight,
+                                          sample_disparity)
 
 F32 = np.float32
 
@@ -61,7 +62,7 @@ def dense_depth(images: Mapping[str, NDArray], rig: DepthRig) -> DenseDepth:
         return DenseDepth(empty, np.zeros(shape, F32), defect, ())
     dp = rig.params.dense
     rect = rig.rectification(dp.focal_scale)
-    ranges, confs, used = [], [], []
+    ranges, confs, disps, used = [], [], [], []
     for name, pair in rect.pairs.items():
         if image_defect(images[name]) is not None:
             continue
@@ -72,11 +73,13 @@ def dense_depth(images: Mapping[str, NDArray], rig: DepthRig) -> DenseDepth:
         d, c = sample_disparity(res.disparity, res.confidence, grid.xy, rig.params.fusion.edge_disparity_px)
         d[~grid.inside] = np.nan
         c[~grid.inside] = 0.0
+        c *= obliquity_weight(grid.ray_z, rig.params.fusion)
         ranges.append(disparity_to_range(d, pair.fb, grid.ray_z))
         confs.append(c)
+        disps.append(d)
         used.append(name)
     if not ranges:
         return DenseDepth(empty, np.zeros(shape, F32), "no_valid_depth", ())
-    rng, conf = fuse_pairs(ranges, confs, rig.params.fusion)
+    rng, conf = fuse_pairs(ranges, confs, rig.params.fusion, disps)
     status = "ok" if np.isfinite(rng).any() else "no_valid_depth"
     return DenseDepth(rng, conf, status, tuple(used))

@@ -3,16 +3,7 @@
 A matcher takes a rectified pair — the reference (MID) image and the partner (side) image,
 same size, rows aligned, the partner displaced to ``+x`` so that a point at reference column
 ``x`` appears at partner column ``x − d`` with ``d >= 0`` — and returns a disparity map on the
-reference image with a per-pixel confidence in [0, 1].
-
-Confidence (both backends) is the product of
-    * left–right consistency: the partner-referenced disparity map, read at ``x − d``, must
-      give back ``d`` (Gaussian in the residual, zero beyond ``lr_max_px``);
-    * uniqueness: SGBM's ratio test between the best and second-best aggregated cost (a
-      failing pixel has no disparity); an ONNX export's own confidence output when it has one;
-    * texture: the local energy of the horizontal gradient against the sensor noise level
-      (flat, black or saturated regions get ~0);
-    * match quality: the zero-mean normalised cross-correlation of the two patches at ``d``.
+reference image with a per-pixel confidence in [0, 1] (:mod:`~megovista_core.depth.confidence`).
 """
 
 from __future__ import annotations
@@ -26,160 +17,13 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from megovista_core.depth.confidence import ConfidenceParams, MatchResult, post_process, to_gray
 from megovista_core.errors import InputError
 
 F32 = np.float32
 
-
-@dataclass
-class MatchResult:
-    """A disparity map on the reference image.
-
-    Attributes:
-        disparity: (H, W) float32 pixels, NaN where the matcher gave none.
-        confidence: (H, W) float32 in [0, 1] (0 where ``disparity`` is NaN).
-    """
-
-    disparity: NDArray[np.float32]
-    confidence: NDArray[np.float32]
-
-
-@dataclass(frozen=True)
-class ConfidenceParams:
-    """Per-pixel confidence terms.
-
-    Attributes:
-        lr_sigma_px: left–right residual at which consistency falls to e^-1, pixels.
-        lr_max_px: residual beyond which a pixel is rejected, pixels.
-        texture_noise: gradient energy (grey levels) at which texture confidence is 1/2.
-        texture_window: side of the window of the texture measure, pixels.
-        ncc_window: side of the window of the correlation measure, pixels.
-        ncc_floor: correlation at and below which match quality is 0.
-        edge_window: side of the window over which the disparity's spread is measured.
-        edge_rel: spread (relative to the disparity, plus half a pixel) at which the edge
-            term falls to e^-1: pixels at a depth discontinuity, where matchers fatten the
-            foreground over the background, are distrusted.
-        band_edge_px: disparities this close to the top of the search range are dropped
-            (the true match is probably beyond it: something nearer than the range allows).
-    """
-
-    lr_sigma_px: float = 0.75
-    lr_max_px: float = 1.5
-    texture_noise: float = 4.0
-    texture_window: int = 7
-    ncc_window: int = 7
-    ncc_floor: float = 0.3
-    edge_window: int = 5
-    edge_rel: float = 0.05
-    band_edge_px: float = 1.0
-
-
-def to_gray(image: NDArray) -> NDArray[np.uint8]:
-    """A uint8 single-channel view of a BGR or grey image."""
-    if image.ndim == 3 and image.shape[2] == 3:
-        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    return np.ascontiguousarray(image.reshape(image.shape[:2]))
-
-
-def texture_confidence(gray: NDArray, params: ConfidenceParams) -> NDArray[np.float32]:
-    """Texture term: ``t² / (t² + n²)`` of the windowed RMS horizontal gradient ``t``.
-
-    Args:
-        gray: (H, W) uint8 image.
-        params: confidence parameters.
-
-    Returns:
-        (H, W) float32 in [0, 1).
-    """
-    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3) * F32(0.25)
-    k = params.texture_window
-    e = cv2.boxFilter(gx * gx, cv2.CV_32F, (k, k))
-    n2 = F32(params.texture_noise ** 2)
-    return e / (e + n2)
-
-
-def warp_partner(partner: NDArray, disparity: NDArray[np.float32]) -> NDArray:
-    """The partner image sampled at ``(x − d, y)`` for every reference pixel (bilinear)."""
-    H, W = disparity.shape
-    xs = np.arange(W, dtype=F32)[None, :] - np.nan_to_num(disparity, nan=-1e4)
-    ys = np.broadcast_to(np.arange(H, dtype=F32)[:, None], (H, W))
-    return cv2.remap(partner, xs.astype(F32), np.ascontiguousarray(ys), cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_CONSTANT)
-
-
-def ncc_quality(ref: NDArray, partner: NDArray, disparity: NDArray[np.float32],
-                params: ConfidenceParams) -> NDArray[np.float32]:
-    """Match-quality term from the windowed ZNCC of the patches at the found disparity.
-
-    Args:
-        ref, partner: (H, W) uint8 rectified grey images.
-        disparity: (H, W) float32 (NaN: none).
-        params: confidence parameters.
-
-    Returns:
-        (H, W) float32 in [0, 1]: ``(zncc − floor) / (1 − floor)`` clipped.
-    """
-    a = ref.astype(F32)
-    b = warp_partner(partner, disparity).astype(F32)
-    k = (params.ncc_window, params.ncc_window)
-    ma = cv2.boxFilter(a, cv2.CV_32F, k)
-    mb = cv2.boxFilter(b, cv2.CV_32F, k)
-    va = cv2.boxFilter(a * a, cv2.CV_32F, k) - ma * ma
-    vb = cv2.boxFilter(b * b, cv2.CV_32F, k) - mb * mb
-    cab = cv2.boxFilter(a * b, cv2.CV_32F, k) - ma * mb
-    zncc = cab / np.sqrt(np.maximum(va * vb, F32(1e-3)))
-    q = (zncc - F32(params.ncc_floor)) / F32(1.0 - params.ncc_floor)
-    return np.clip(q, 0.0, 1.0).astype(F32)
-
-
-def edge_confidence(disparity: NDArray[np.float32], params: ConfidenceParams) -> NDArray[np.float32]:
-    """Edge term: ``exp(-(spread / (edge_rel·d + 0.5))²)`` of the windowed disparity spread.
-
-    Args:
-        disparity: (H, W) float32 (NaN: none; ignored in the spread).
-        params: confidence parameters.
-
-    Returns:
-        (H, W) float32 in (0, 1].
-    """
-    valid = ~np.isnan(disparity)
-    k = np.ones((params.edge_window, params.edge_window), np.uint8)
-    hi = cv2.dilate(np.where(valid, disparity, F32(-1e6)).astype(F32), k)
-    lo = cv2.erode(np.where(valid, disparity, F32(1e6)).astype(F32), k)
-    spread = np.maximum(hi - lo, F32(0.0))
-    tol = F32(params.edge_rel) * np.nan_to_num(disparity, nan=0.0) + F32(0.5)
-    return np.exp(-(spread / tol) ** 2).astype(F32)
-
-
-def finish_confidence(disparity: NDArray[np.float32], confidence: NDArray[np.float32],
-                      min_disparity: int, num_disparities: int, params: ConfidenceParams) -> None:
-    """Apply the edge term and the search-range rule in place (shared by every backend)."""
-    top = F32(min_disparity + num_disparities - 1 - params.band_edge_px)
-    with np.errstate(invalid="ignore"):
-        disparity[disparity >= top] = np.nan
-    confidence *= edge_confidence(disparity, params)
-    confidence[np.isnan(disparity)] = 0.0
-
-
-def lr_consistency(disp_ref: NDArray[np.float32], disp_partner: NDArray[np.float32],
-                   params: ConfidenceParams) -> NDArray[np.float32]:
-    """Left–right term from a partner-referenced disparity map.
-
-    Args:
-        disp_ref: (H, W) reference disparities (NaN: none).
-        disp_partner: (H, W) partner-referenced disparities, positive, so that partner pixel
-            ``x'`` matches reference pixel ``x' + d'`` (NaN: none).
-        params: confidence parameters.
-
-    Returns:
-        (H, W) float32 in [0, 1]; 0 where the residual exceeds ``lr_max_px`` or either is NaN.
-    """
-    back = warp_partner(np.nan_to_num(disp_partner, nan=-1e3).astype(F32), disp_ref)
-    # Bilinear reads across a disparity edge mix both sides; the residual catches that too.
-    res = np.abs(back - disp_ref)
-    c = np.exp(-(res / F32(params.lr_sigma_px)) ** 2)
-    c[~(res <= params.lr_max_px)] = 0.0
-    return c.astype(F32)
+__all__ = ["ConfidenceParams", "MatchResult", "OnnxMatcher", "OnnxParams", "SgbmMatcher", "SgbmParams",
+           "StereoMatcher", "make_matcher", "normalise_for_network"]
 
 
 class StereoMatcher(abc.ABC):
@@ -198,7 +42,7 @@ class StereoMatcher(abc.ABC):
 
     @abc.abstractmethod
     def match(self, ref: NDArray, partner: NDArray, min_disparity: int,
-              num_disparities: int) -> MatchResult:
+              num_disparities: int, columns: tuple[int, int] | None = None) -> MatchResult:
         """Match a rectified pair.
 
         Args:
@@ -206,10 +50,13 @@ class StereoMatcher(abc.ABC):
             partner: (H, W[, 3]) uint8 partner rectified image, same size.
             min_disparity: smallest disparity searched, pixels.
             num_disparities: size of the search range, pixels (a multiple of 16 for SGBM).
+            columns: ``(c0, c1)``: only reference columns ``c0 … c1 − 1`` are wanted (the
+                rest is context for the search); None: all.
 
         Returns:
-            The disparity and confidence on ``ref``'s grid. Columns whose search would
-            leave the partner image (``x < min_disparity + num_disparities``) may be NaN.
+            The disparity and confidence on ``ref``'s grid (its ``columns``). Columns whose
+            search would leave the partner image (``x < min_disparity + num_disparities``)
+            may be NaN.
         """
 
 
@@ -228,6 +75,8 @@ class SgbmParams:
             graded left–right term (twice the cost); otherwise SGBM's internal check on its
             own cost volume (``disp12MaxDiff`` = 1 px) makes the left–right term binary.
         color: match the BGR images (else grey).
+        subpixel: refine the disparities by windowed Lucas–Kanade (:func:`refine_subpixel`).
+        subpixel_window: its window side, pixels.
         confidence: confidence terms.
     """
 
@@ -240,6 +89,8 @@ class SgbmParams:
     mode: str = "3way"
     left_right: bool = False
     color: bool = False
+    subpixel: bool = True
+    subpixel_window: int = 7
     confidence: ConfidenceParams = ConfidenceParams()
 
 
@@ -283,7 +134,7 @@ class SgbmMatcher(StereoMatcher):
         return self._cache[key]
 
     def match(self, ref: NDArray, partner: NDArray, min_disparity: int,
-              num_disparities: int) -> MatchResult:
+              num_disparities: int, columns: tuple[int, int] | None = None) -> MatchResult:
         if ref.shape != partner.shape:
             raise ValueError(f"rectified images differ in size: {ref.shape} vs {partner.shape}")
         num_disparities = max(16, int(np.ceil(num_disparities / 16.0)) * 16)
@@ -295,17 +146,15 @@ class SgbmMatcher(StereoMatcher):
         invalid_raw = (min_disparity - 1) * 16
         disp = raw.astype(F32) * F32(1.0 / 16.0)
         disp[raw <= invalid_raw] = np.nan
-        conf = texture_confidence(gl, p.confidence) * ncc_quality(gl, gr, disp, p.confidence)
+        rdisp = None
         if right is not None:
             rraw = right.compute(b, a)
             # The right matcher reports negative disparities; its invalid value is its
             # minDisparity - 1.
             rdisp = -rraw.astype(F32) * F32(1.0 / 16.0)
             rdisp[rraw <= (right.getMinDisparity() - 1) * 16] = np.nan
-            conf *= lr_consistency(disp, rdisp, p.confidence)
-        conf = conf.astype(F32)
-        finish_confidence(disp, conf, int(min_disparity), num_disparities, p.confidence)
-        return MatchResult(disp, conf)
+        return post_process(gl, gr, disp, rdisp, int(min_disparity), num_disparities, columns,
+                             p.confidence, p.subpixel, p.subpixel_window)
 
 
 # ---------------------------------------------------------------------------- ONNX
@@ -409,27 +258,25 @@ class OnnxMatcher(StereoMatcher):
         return np.ascontiguousarray(disp), conf
 
     def match(self, ref: NDArray, partner: NDArray, min_disparity: int,
-              num_disparities: int) -> MatchResult:
+              num_disparities: int, columns: tuple[int, int] | None = None) -> MatchResult:
         if ref.shape != partner.shape:
             raise ValueError(f"rectified images differ in size: {ref.shape} vs {partner.shape}")
         p = self.params
         disp, net_conf = self._run(ref, partner)
         # The network searches any disparity; outside the asked range is not trusted.
-        disp = disp + F32(0.0)
         out = ~((disp >= min_disparity - 0.5) & (disp <= min_disparity + num_disparities))
         disp[out] = np.nan
-        gl, gr = to_gray(ref), to_gray(partner)
-        conf = texture_confidence(gl, p.confidence) * ncc_quality(gl, gr, disp, p.confidence)
-        if net_conf is not None:
-            conf *= net_conf
+        rdisp = None
         if p.left_right:
             # Partner-referenced map: mirror both images and swap them.
             rdisp, _ = self._run(np.ascontiguousarray(partner[:, ::-1]), np.ascontiguousarray(ref[:, ::-1]))
             rdisp = np.ascontiguousarray(rdisp[:, ::-1])
-            conf *= lr_consistency(disp, rdisp, p.confidence)
-        conf = conf.astype(F32)
-        finish_confidence(disp, conf, int(min_disparity), int(num_disparities), p.confidence)
-        return MatchResult(disp, conf)
+        res = post_process(to_gray(ref), to_gray(partner), disp, rdisp, int(min_disparity),
+                            int(num_disparities), columns, p.confidence, False, 0)
+        if net_conf is not None:
+            c0, c1 = columns if columns is not None else (0, disp.shape[1])
+            res.confidence *= net_conf[:, c0:c1]
+        return res
 
 
 def make_matcher(kind: str = "sgbm", sgbm: SgbmParams | None = None,

@@ -55,8 +55,8 @@ class RectifyParams:
     """
 
     focal_scale: float = 1.0
-    half_fov_x_deg: float = 62.0
-    half_fov_y_deg: float = 62.0
+    half_fov_x_deg: float = 70.0
+    half_fov_y_deg: float = 70.0
     max_theta_deg: float = 95.0
 
     def validate(self) -> None:
@@ -122,9 +122,20 @@ class PinholeView:
         return np.stack([x, y], -1)
 
 
+def _rounded(obj: object) -> object:
+    if isinstance(obj, float):
+        return float(f"{obj:.10g}")
+    if isinstance(obj, dict):
+        return {k: _rounded(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_rounded(v) for v in obj]
+    return obj
+
+
 def calibration_key(calib: RigCalibration) -> str:
-    """A content hash of a calibration (its canonical JSON), hex."""
-    text = json.dumps(calib.to_dict(), sort_keys=True)
+    """A content hash of a calibration: its JSON, numbers to 10 significant digits (so a
+    calibration read back from its own JSON has the same key), hex."""
+    text = json.dumps(_rounded(calib.to_dict()), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
@@ -178,6 +189,21 @@ class MidGrid:
     xy: NDArray[np.float32]
     inside: NDArray[np.bool_]
     ray_z: NDArray[np.float32]
+
+
+_GRID_RAYS: OrderedDict[tuple, tuple[Array, NDArray[np.bool_]]] = OrderedDict()
+
+
+def grid_rays(model: KannalaBrandt) -> tuple[Array, NDArray[np.bool_]]:
+    """A camera's pixel-centre rays (:meth:`KannalaBrandt.pixel_grid_rays`), cached per model."""
+    key = (model.width, model.height, *map(float, model.params))
+    hit = _GRID_RAYS.get(key)
+    if hit is None:
+        hit = model.pixel_grid_rays()
+        _GRID_RAYS[key] = hit
+        while len(_GRID_RAYS) > 2:
+            _GRID_RAYS.popitem(last=False)
+    return hit
 
 
 def _submap(table: NDArray[np.float32], x0: int, y0: int, x1: int, y1: int) -> NDArray[np.float32]:
@@ -251,22 +277,10 @@ class RectifiedPair:
         """(H, W) rectified pixels whose ray both fisheyes see (at infinity)."""
         return self.valid_ref & self.valid_partner
 
-    @cached_property
-    def ray_norm(self) -> NDArray[np.float32]:
-        """(H, W) ``range / Z`` of each rectified pixel's ray: ``sqrt(1 + x̄² + ȳ²)``."""
-        g = self.view.grid()
-        xn = (g[..., 0] - self.view.cx) / self.view.f
-        yn = (g[..., 1] - self.view.cy) / self.view.f
-        return np.sqrt(1.0 + xn * xn + yn * yn).astype(np.float32)
-
     @property
     def fb(self) -> float:
         """``f·B``: disparity (px) × depth (m)."""
         return self.view.f * self.baseline_m
-
-    def disparity_for_depth(self, z_m: float) -> float:
-        """Disparity (px) of a point at depth ``z_m`` along e3."""
-        return self.fb / z_m
 
     # ------------------------------------------------------------------ mapping
     def rect_from_ref_pixels(self, uv: Array) -> tuple[Array, Array]:
@@ -295,7 +309,7 @@ class RectifiedPair:
     @cached_property
     def mid_grid(self) -> "MidGrid":
         """Where every MID fisheye pixel centre lands on the rectified plane (cached)."""
-        rays, ok = self.ref_model.pixel_grid_rays()
+        rays, ok = grid_rays(self.ref_model)
         xy, ok = self._to_rect(rays, ok, self.ref_from_rect)
         W, H = self.view.width, self.view.height
         inside = ok & (xy[..., 0] >= 0) & (xy[..., 0] <= W - 1) & (xy[..., 1] >= 0) & (xy[..., 1] <= H - 1)
@@ -338,24 +352,6 @@ class RectifiedPair:
         table = self.map_ref if which == "ref" else self.map_partner
         sub = _submap(table, *window)
         return cv2.remap(image, sub, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-
-    def range_from_disparity(self, disparity: NDArray, window: tuple[int, int, int, int] | None = None
-                             ) -> NDArray[np.float32]:
-        """Range from MID's centre along each rectified pixel's ray.
-
-        Args:
-            disparity: (h, w) float disparity, pixels (NaN or <= 0: invalid).
-            window: the window ``disparity`` covers, or None for the whole view.
-
-        Returns:
-            (h, w) float32 metres, NaN where invalid.
-        """
-        norm = self.ray_norm if window is None else self.ray_norm[window[1]:window[3], window[0]:window[2]]
-        d = np.asarray(disparity, dtype=np.float32)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            r = np.float32(self.fb) * norm / d
-        r[~(d > 0)] = np.nan
-        return r
 
 
 class RigRectification:

@@ -20,8 +20,9 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from megovista_core.depth.config import DepthRig, RoiParams
-from megovista_core.depth.fusion import disparity_to_range, fuse_pairs, image_defect, sample_disparity
+from megovista_core.depth.config import DepthRig
+from megovista_core.depth.fusion import (disparity_to_range, fuse_pairs, image_defect, obliquity_weight,
+                                          sample_disparity)
 from megovista_core.depth.point import NONE, PointRange, point_range
 from megovista_core.depth.rectify import RectifiedPair
 
@@ -87,11 +88,13 @@ class _PairPlan:
 
 
 def _mid_window(bbox: Sequence[float], margin: int, width: int, height: int) -> tuple[int, int, int, int] | None:
+    if len(bbox) != 4 or not all(math.isfinite(float(b)) for b in bbox):
+        return None
     u0 = max(int(math.floor(min(bbox[0], bbox[2]))) - margin, 0)
     v0 = max(int(math.floor(min(bbox[1], bbox[3]))) - margin, 0)
     u1 = min(int(math.ceil(max(bbox[0], bbox[2]))) + margin + 1, width)
     v1 = min(int(math.ceil(max(bbox[1], bbox[3]))) + margin + 1, height)
-    if not all(math.isfinite(float(b)) for b in bbox) or u0 >= u1 or v0 >= v1:
+    if u0 >= u1 or v0 >= v1:
         return None
     return u0, v0, u1, v1
 
@@ -104,13 +107,15 @@ def _bounds(xy: NDArray[np.float32], inside: NDArray[np.bool_], pad: int) -> tup
             int(math.ceil(np.nanmax(x))) + pad + 1, int(math.ceil(np.nanmax(y))) + pad + 1)
 
 
-def _band(pair: RectifiedPair, rz: NDArray[np.float32], p: RoiParams) -> tuple[int, int]:
-    d_lo = int(math.floor(pair.fb / (p.range_max_m * float(rz.max()))))
-    d_hi = pair.fb / (p.range_min_m * float(rz.min()))
+def _band(pair: RectifiedPair, rz: NDArray[np.float32], near: float, far: float) -> tuple[int, int]:
+    """Disparity band ``(d_lo, n)`` of ranges ``[near, far]`` over rays with these ``r_z``."""
+    d_lo = int(math.floor(pair.fb / (far * float(rz.max()))))
+    d_hi = pair.fb / (near * float(rz.min()))
     return d_lo, int(min(MAX_DISPARITIES, math.ceil((d_hi - d_lo + 1) / 16.0) * 16))
 
 
-def _plan(rig: DepthRig, partner: str, win: tuple[int, int, int, int]) -> _PairPlan | None:
+def _plan(rig: DepthRig, partner: str, win: tuple[int, int, int, int],
+          band: tuple[float, float]) -> _PairPlan | None:
     """Choose the focal scale, the rectified window and the disparity band of one pair.
 
     The scale is the largest whose window samples the box at most ``max_density`` times as
@@ -128,12 +133,13 @@ def _plan(rig: DepthRig, partner: str, win: tuple[int, int, int, int]) -> _PairP
     x0, y0, x1, y1 = _bounds(top.xy[v0:v1, u0:u1], inside, 0)
     rz = top.ray_z[v0:v1, u0:u1][inside]
     top_pair = rig.rectification(scales[0]).pairs[partner]
-    _, n_top = _band(top_pair, rz, p)
+    _, n_top = _band(top_pair, rz, *band)
     chosen = scales[-1]
     for s in scales:
         k = s / scales[0]
         w, h, n = (x1 - x0) * k, (y1 - y0) * k, n_top * k
-        if w * h <= p.max_density * n_in and (w + 2 * pad + sum(rig.matcher.margins(int(n)))) * (h + 2 * pad) <= p.max_window_px:
+        pixels = (w + 2 * pad + sum(rig.matcher.margins(int(n)))) * (h + 2 * pad)
+        if w * h <= p.max_density * n_in and pixels <= p.max_window_px:
             chosen = s
             break
     pair = rig.rectification(chosen).pairs[partner]
@@ -143,7 +149,7 @@ def _plan(rig: DepthRig, partner: str, win: tuple[int, int, int, int]) -> _PairP
     if not inside.any():
         return None
     rzw = grid.ray_z[v0:v1, u0:u1]
-    d_lo, n = _band(pair, rzw[inside], p)
+    d_lo, n = _band(pair, rzw[inside], *band)
     return _PairPlan(pair, xy, inside, rzw, _bounds(xy, inside, pad), d_lo, n)
 
 
@@ -162,12 +168,14 @@ def _match_window(rig: DepthRig, images: Mapping[str, NDArray], pair: RectifiedP
     defect = image_defect(part[:, ml:ml + x1 - x0])
     if defect is not None:
         return defect
-    res = rig.matcher.match(ref, part, 0, n)
-    return res.disparity[:, ml:ml + x1 - x0] + F32(d_lo), res.confidence[:, ml:ml + x1 - x0]
+    res = rig.matcher.match(ref, part, 0, n, columns=(ml, ml + x1 - x0))
+    return res.disparity + F32(d_lo), res.confidence
 
 
-def _pair_depth(rig: DepthRig, images: Mapping[str, NDArray], plan: _PairPlan) -> tuple[NDArray[np.float32], NDArray[np.float32], str | None]:
-    """Range and confidence of one pair on the MID window (NaN / 0 where none)."""
+def _pair_depth(rig: DepthRig, images: Mapping[str, NDArray], plan: _PairPlan
+                ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32] | str]:
+    """Range, confidence and disparity of one pair on the MID window (NaN / 0 where none),
+    or the partner image's defect in place of the disparity."""
     pair = plan.pair
     got = _match_window(rig, images, pair, plan.window, plan.d_lo, plan.n_disp)
     if isinstance(got, str):
@@ -179,7 +187,48 @@ def _pair_depth(rig: DepthRig, images: Mapping[str, NDArray], plan: _PairPlan) -
     d, c = sample_disparity(disp, conf, local, rig.params.fusion.edge_disparity_px)
     d[~plan.inside] = np.nan
     c[~plan.inside] = 0.0
-    return disparity_to_range(d, pair.fb, plan.ray_z), c, None
+    c *= obliquity_weight(plan.ray_z, rig.params.fusion)
+    return disparity_to_range(d, pair.fb, plan.ray_z), c, d
+
+
+def _one(images: Mapping[str, NDArray], req: RoiRequest, rig: DepthRig,
+         band: tuple[float, float]) -> RoiDepth:
+    mid = rig.calibration.mid.model
+    win = _mid_window(req.bbox, rig.params.roi.margin_px, mid.width, mid.height)
+    if win is None:
+        return RoiDepth(req, OUTSIDE_IMAGE)
+    u0, v0, u1, v1 = win
+    plans = [pl for pl in (_plan(rig, s, win, band) for s in rig.partners) if pl is not None]
+    if rig.params.roi.pairs == "best" and len(plans) > 1:
+        # The pair that sees most of the box, nearest its view's centre (least stretched).
+        plans = [max(plans, key=lambda pl: float(pl.inside.mean() * pl.ray_z[pl.inside].mean()))]
+    if not plans:
+        return RoiDepth(req, OUTSIDE_COMMON_VIEW, (u0, v0))
+    defect = image_defect(images["mid"][v0:v1, u0:u1])
+    if defect is not None:
+        return RoiDepth(req, defect, (u0, v0))
+    ranges, confs, disps, used, defects = [], [], [], [], []
+    for pl in plans:
+        r, c, d = _pair_depth(rig, images, pl)
+        if isinstance(d, str):
+            defects.append(d)
+            continue
+        ranges.append(r)
+        confs.append(c)
+        disps.append(d)
+        used.append(pl.pair.partner)
+    if not ranges:
+        return RoiDepth(req, defects[0], (u0, v0))
+    rng, conf = fuse_pairs(ranges, confs, rig.params.fusion, disps)
+    valid = float(np.isfinite(rng).mean())
+    pt = NONE
+    if req.point is not None and all(math.isfinite(float(x)) for x in req.point):
+        pp = rig.params.point
+        diag = math.hypot(req.bbox[2] - req.bbox[0], req.bbox[3] - req.bbox[1])
+        radius = min(max(pp.radius_frac * diag, pp.radius_min_px), pp.radius_max_px)
+        pt = point_range(rng, conf, (u0, v0), (float(req.point[0]), float(req.point[1])), radius, pp)
+    status = OK if valid > 0 else NO_VALID_DEPTH
+    return RoiDepth(req, status, (u0, v0), rng, conf, valid, pt, tuple(used))
 
 
 def roi_depth(images: Mapping[str, NDArray], requests: Sequence[RoiRequest], rig: DepthRig) -> list[RoiDepth]:
@@ -195,45 +244,5 @@ def roi_depth(images: Mapping[str, NDArray], requests: Sequence[RoiRequest], rig
         One :class:`RoiDepth` per request, in order; degenerate requests come back flagged
         and empty.
     """
-    mid = rig.calibration.mid.model
-    out: list[RoiDepth] = []
-    for req in requests:
-        win = _mid_window(req.bbox, rig.params.roi.margin_px, mid.width, mid.height)
-        if win is None:
-            out.append(RoiDepth(req, OUTSIDE_IMAGE))
-            continue
-        u0, v0, u1, v1 = win
-        plans = [pl for pl in (_plan(rig, s, win) for s in rig.partners) if pl is not None]
-        if rig.params.roi.pairs == "best" and len(plans) > 1:
-            # The pair that sees most of the box, nearest its view's centre (least stretched).
-            plans = [max(plans, key=lambda pl: float(pl.inside.mean() * pl.ray_z[pl.inside].mean()))]
-        if not plans:
-            out.append(RoiDepth(req, OUTSIDE_COMMON_VIEW, (u0, v0)))
-            continue
-        defect = image_defect(images["mid"][v0:v1, u0:u1])
-        if defect is not None:
-            out.append(RoiDepth(req, defect, (u0, v0)))
-            continue
-        ranges, confs, used, defects = [], [], [], []
-        for pl in plans:
-            r, c, bad = _pair_depth(rig, images, pl)
-            if bad is not None:
-                defects.append(bad)
-                continue
-            ranges.append(r)
-            confs.append(c)
-            used.append(pl.pair.partner)
-        if not ranges:
-            out.append(RoiDepth(req, defects[0], (u0, v0)))
-            continue
-        rng, conf = fuse_pairs(ranges, confs, rig.params.fusion)
-        valid = float(np.isfinite(rng).mean())
-        pt = NONE
-        if req.point is not None and all(math.isfinite(float(x)) for x in req.point):
-            pp = rig.params.point
-            diag = math.hypot(req.bbox[2] - req.bbox[0], req.bbox[3] - req.bbox[1])
-            radius = min(max(pp.radius_frac * diag, pp.radius_min_px), pp.radius_max_px)
-            pt = point_range(rng, conf, (u0, v0), (float(req.point[0]), float(req.point[1])), radius, pp)
-        status = OK if valid > 0 else NO_VALID_DEPTH
-        out.append(RoiDepth(req, status, (u0, v0), rng, conf, valid, pt, tuple(used)))
-    return out
+    band = (rig.params.roi.range_min_m, rig.params.roi.range_max_m)
+    return [_one(images, req, rig, band) for req in requests]

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from megovista_core.errors import InputError, QualityError
 from megovista_core.geometry.se3 import invert_poses
@@ -193,8 +194,9 @@ def reconstruct_head(recording: Path, params: HeadParams, workdir: Path,
 
         # 5. Every frame localised against the frozen map.
         t0 = time.perf_counter()
-        poses = localize_sequence(n, kf, m.frame_pose, key_obs, calib, cams, frames, params.localize,
-                                  progress=lambda f, msg: progress(0.6 + 0.35 * f, msg))
+        with threadpool_limits(1):  # thousands of 6×6 solves: BLAS threads only cost here
+            poses = localize_sequence(n, kf, m.frame_pose, key_obs, calib, cams, frames, params.localize,
+                                      progress=lambda f, msg: progress(0.6 + 0.35 * f, msg))
         times["pnp"] = time.perf_counter() - t0
         frames.close()
         R_v, p_v = invert_poses(poses.R, poses.t)  # visual_from_rig

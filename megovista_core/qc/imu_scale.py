@@ -45,7 +45,7 @@ class ImuScaleParams:
         step_s: the second-difference step h, seconds (windows span 2h).
         block_s: jackknife block length, seconds.
         min_windows: fewest windows for an estimate.
-        min_excitation_m_s2: below this RMS dynamic acceleration the route is inconclusive.
+        min_excitation_m_s2: below this RMS acceleration of the rig the route is inconclusive.
         max_sigma: an estimate less certain than this (1σ) is inconclusive.
         huber_k: Huber threshold of the IRLS, in robust standard deviations.
         max_frame_gap: largest relative deviation of a window's frame spacing from h.
@@ -68,7 +68,8 @@ class ScaleEstimate:
         scale: fitted s (visual ≈ s · true); NaN if no estimate.
         sigma: its 1σ uncertainty (jackknife).
         windows: windows used.
-        excitation_m_s2: RMS dynamic acceleration over the windows.
+        excitation_m_s2: RMS of the visual trajectory's (kernel-averaged) acceleration over
+            the windows, in its own units.
         gravity: (3,) fitted γ / s, the visual world's gravity, m/s².
         bias: (3,) fitted accelerometer bias, m/s².
         residual_rms_m: RMS of the fit's residuals, metres.
@@ -142,7 +143,7 @@ def window_system(traj: PoseTrajectory, imu: ImuData, calibration: RigCalibratio
     Rf, lever = _imu_trajectory(traj, calibration)
     pf = traj.t
     period = float(np.median(np.diff(tf)))
-    m = max(1, int(round(params.step_s / period)))
+    m = max(1, round(params.step_s / period))
     f_acc = imu_c.linear_acceleration
     A, d, centres = [], [], []
     n = len(tf)
@@ -218,16 +219,24 @@ def estimate_imu_scale(traj: PoseTrajectory, imu: ImuData | None, calibration: R
     K = len(A)
     if K < params.min_windows:
         return _none(f"{K} usable windows (< {params.min_windows})", K)
-    theta, w = _irls(A, d, params.huber_k)
+    theta, _ = _irls(A, d, params.huber_k)
     s = float(theta[0])
     G = A[:, 0, 1]
-    # Excitation: RMS of the kernel-averaged true acceleration of the windows.
-    acc = (A @ theta) / (s * G[:, None])
-    excitation = float(np.sqrt(np.mean(np.sum(acc ** 2, axis=1))))
+    # Excitation: RMS of the visual trajectory's kernel-averaged acceleration (fit-free).
+    excitation = float(np.sqrt(np.mean(np.sum((d / G[:, None]) ** 2, axis=1))))
+    bad = None
+    if excitation < params.min_excitation_m_s2:
+        bad = f"excitation {excitation:.3f} m/s² below {params.min_excitation_m_s2}"
+    elif not np.isfinite(s) or s <= 0:
+        bad = f"no positive scale fits (s = {s:.4g})"
+    if bad is not None:
+        out = _none(bad, K)
+        return ScaleEstimate(out.scale, out.sigma, K, excitation, out.gravity, out.bias,
+                             out.residual_rms_m, False, out.reason)
     resid = np.linalg.norm(A @ theta - d, axis=1)
     # Jackknife over blocks.
     span = c[-1] - c[0]
-    nb = int(np.clip(round(span / params.block_s), 2, 60))
+    nb = min(max(round(span / params.block_s), 2), 60)
     edges = np.linspace(c[0], c[-1] + 1e-9, nb + 1)
     block = np.clip(np.searchsorted(edges, c, side="right") - 1, 0, nb - 1)
     est = []

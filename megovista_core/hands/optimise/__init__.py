@@ -6,12 +6,25 @@ observation selection (:mod:`.selection`), the objective's terms (:mod:`.terms`,
 :mod:`.sequence`), one typed configuration (:mod:`.config`).
 """
 
-from megovista_core.hands.optimise.config import (AnatomyLimits, OptimiseConfig, SelectionConfig,
-                                                  SolverConfig, TermScales, TermWeights)
-from megovista_core.hands.optimise.observations import (HandInit, HandObservations,
-                                                        SequenceObservations)
-from megovista_core.hands.optimise.result import (ChunkRecord, ConvergenceRecord, HandSequence,
-                                                  SequenceResult)
+from megovista_core.hands.optimise.config import (
+                                                  AnatomyLimits,
+                                                  OptimiseConfig,
+                                                  SelectionConfig,
+                                                  SolverConfig,
+                                                  TermScales,
+                                                  TermWeights,
+)
+from megovista_core.hands.optimise.observations import (
+                                                  HandInit,
+                                                  HandObservations,
+                                                  SequenceObservations,
+)
+from megovista_core.hands.optimise.result import (
+                                                  ChunkRecord,
+                                                  ConvergenceRecord,
+                                                  HandSequence,
+                                                  SequenceResult,
+)
 from megovista_core.hands.optimise.sequence import optimise_sequence
 
 __all__ = ["AnatomyLimits", "ChunkRecord", "ConvergenceRecord", "HandInit", "HandObservations",

@@ -122,8 +122,10 @@ class SelectionConfig:
         min_valid_fraction: smallest fraction of valid depth pixels in the wrist's patch.
         max_depth_spread_m: largest dispersion of the depth samples around the wrist.
         depth_range_m: (min, max) plausible wrist range.
-        depth_window: frames of the temporal median the range is compared with.
-        depth_max_dev_m: largest deviation from that median (plus ``depth_mad_factor`` MADs).
+        depth_window: frames of the window a range is predicted from (a robust local
+            quadratic through its neighbours, not itself).
+        depth_max_dev_m: largest deviation from that prediction, plus ``depth_mad_factor``
+            times the neighbours' robust residual scale.
         depth_mad_factor: see ``depth_max_dev_m``.
         depth_init_tolerance: largest relative disagreement between the measured range and
             the initialisation's (a per-frame regressor's depth is off by centimetres, not by
@@ -131,7 +133,8 @@ class SelectionConfig:
         spread_range: (min, max) RMS distance of the keypoints from their centroid over the
             box diagonal.
         bone_ratio_log_tol: largest median |log| of the ratio between 2D bone lengths and the
-            initialisation's projected bones, after removing their common scale.
+            initialisation's projected bones, after removing their common scale; and largest
+            median over fingers of |log| of (finger / metacarpal length), 2D over the init's.
         lr_min_wrist_box_fraction: two hands whose 2D wrists are closer than this fraction of
             the mean box diagonal disagree (the same hand claimed twice).
         lr_max_iou: boxes overlapping more than this disagree as well.
@@ -144,7 +147,7 @@ class SelectionConfig:
     min_score: float = 0.4
     min_keypoint_conf: float = 0.2
     min_keypoints: int = 8
-    outlier_box_fraction: float = 0.15
+    outlier_box_fraction: float = 0.2
     min_depth_conf: float = 0.3
     min_valid_fraction: float = 0.3
     max_depth_spread_m: float = 0.03

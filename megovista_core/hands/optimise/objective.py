@@ -22,7 +22,11 @@ from megovista_core.hands.anatomy import rom_limits_rad
 from megovista_core.hands.mano_layer import HandLayer, axis_angle_to_matrix
 from megovista_core.hands.optimise import terms
 from megovista_core.hands.optimise.config import OptimiseConfig
-from megovista_core.hands.optimise.torch_geometry import BEND_KIND, anatomy_axes, pose_to_anatomical
+from megovista_core.hands.optimise.torch_geometry import (
+    BEND_KIND,
+    anatomy_axes,
+    pose_to_anatomical,
+)
 
 SIDES = ("left", "right")
 NUM_VARS = 51  # orient 3 | pose 45 | transl 3
@@ -126,7 +130,7 @@ class SequenceObjective:
         self.rom_lo, self.rom_hi = lim[..., 0] - margin, lim[..., 1] + margin
         L = config.limits
         mcp = torch.tensor([k == "mcp" for k in BEND_KIND])
-        deg = lambda a, b: torch.where(mcp, torch.tensor(np.radians(a), dtype=dtype),  # noqa: E731
+        deg = lambda a, b: torch.where(mcp, torch.tensor(np.radians(a), dtype=dtype),
                                        torch.tensor(np.radians(b), dtype=dtype))
         self.flex_lo = deg(L.bend_mcp_flex_deg[0], L.bend_flex_deg[0])
         self.flex_hi = deg(L.bend_mcp_flex_deg[1], L.bend_flex_deg[1])
@@ -168,7 +172,7 @@ class SequenceObjective:
         p, w, sc, L = self.p, self.cfg.weights, self.cfg.scales, self.cfg.limits
         betas = p.betas if betas is None else betas
         dt = p.dt
-        orient, pose, transl = x[:, 0:3], x[:, 3:48], x[:, 48:51]
+        orient, pose = x[:, 0:3], x[:, 3:48]
         J = self.joints(x, betas)
         wrist = J[:, 0]
         out: list[Residual] = []

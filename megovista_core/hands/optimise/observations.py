@@ -78,7 +78,7 @@ class HandObservations:
         return len(self.present)
 
     @staticmethod
-    def empty(num_frames: int) -> "HandObservations":
+    def empty(num_frames: int) -> HandObservations:
         """A hand that is never observed."""
         T = int(num_frames)
         return HandObservations(np.zeros((T, 21, 2)), np.zeros((T, 21)), np.zeros((T, 4)),

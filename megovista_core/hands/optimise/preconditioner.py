@@ -103,18 +103,18 @@ class BandedPreconditioner:
             out[:, cols] = x
         return out
 
-    def as_function(self):  # noqa: ANN201 - returns a torch autograd callable
+    def as_function(self):
         """A differentiable ``z -> L⁻ᵀ z`` on (n, 51) tensors."""
         pre = self
 
         class _Apply(torch.autograd.Function):
             @staticmethod
-            def forward(ctx, z: Tensor) -> Tensor:  # noqa: ANN001
+            def forward(ctx, z: Tensor) -> Tensor:
                 y = pre.apply_transpose_inverse(z.detach().cpu().numpy().astype(np.float64))
                 return torch.as_tensor(y, dtype=z.dtype)
 
             @staticmethod
-            def backward(ctx, g: Tensor) -> Tensor:  # noqa: ANN001
+            def backward(ctx, g: Tensor) -> Tensor:
                 gz = pre.apply_inverse(g.detach().cpu().numpy().astype(np.float64))
                 return torch.as_tensor(gz, dtype=g.dtype)
 

@@ -29,7 +29,11 @@ from numpy.typing import NDArray
 from megovista_core.camera.kannala_brandt import KannalaBrandt
 from megovista_core.hands.mano_layer import HandLayer
 from megovista_core.hands.optimise.config import SelectionConfig
-from megovista_core.hands.optimise.observations import HandInit, HandObservations, SequenceObservations
+from megovista_core.hands.optimise.observations import (
+    HandInit,
+    HandObservations,
+    SequenceObservations,
+)
 from megovista_core.hands.skeleton import OPENPOSE_PARENTS
 
 Array = NDArray[np.float64]
@@ -37,6 +41,8 @@ BoolArray = NDArray[np.bool_]
 CHECKS = ("detection", "spread", "bone_ratio", "depth_validity", "depth_dispersion",
           "depth_init", "left_right")
 BONES = np.array([(int(OPENPOSE_PARENTS[j]), j) for j in range(1, 21)])
+BONE_OF = {j: j - 1 for j in range(1, 21)}  # the bone ending at joint j (rows of BONES)
+FINGERS = [[1, 2, 3, 4], [5, 6, 7, 8], [9, 10, 11, 12], [13, 14, 15, 16], [17, 18, 19, 20]]
 
 
 @dataclass
@@ -115,27 +121,40 @@ def init_joints_mid(init: HandInit, layer: HandLayer) -> Array:
     return out
 
 
-def _rolling_median(x: Array, window: int) -> tuple[Array, Array]:
-    """Centred median and MAD of the finite values of ``x`` (NaN where a window has < 3)."""
+def _local_prediction(x: Array, half: int) -> tuple[Array, Array]:
+    """Each finite value predicted from its neighbours (not itself): a robust local quadratic
+    over ``±half`` frames, and the neighbours' robust residual scale (NaN where fewer than 4
+    neighbours are finite)."""
     T = len(x)
-    half = max(1, window // 2)
-    med = np.full(T, np.nan)
-    mad = np.full(T, np.nan)
+    pred = np.full(T, np.nan)
+    scale = np.full(T, np.nan)
     for t in range(T):
-        v = x[max(0, t - half): t + half + 1]
-        v = v[np.isfinite(v)]
-        if len(v) >= 3:
-            m = np.median(v)
-            med[t] = m
-            mad[t] = np.median(np.abs(v - m))
-    return med, mad
+        j = np.arange(max(0, t - half), min(T, t + half + 1))
+        j = j[(j != t) & np.isfinite(x[j])]
+        if len(j) < 4:
+            continue
+        u = (j - t).astype(np.float64)
+        v = x[j]
+        keep = np.ones(len(j), bool)
+        for _ in range(2):
+            deg = 2 if keep.sum() >= 5 else 1
+            c = np.polyfit(u[keep], v[keep], deg)
+            r = v - np.polyval(c, u)
+            mad = 1.4826 * np.median(np.abs(r[keep])) + 1e-6
+            keep = np.abs(r) <= 3.0 * mad + 1e-9
+            if keep.sum() < 4:
+                keep = np.ones(len(j), bool)
+                break
+        pred[t] = np.polyval(c, 0.0)
+        scale[t] = mad
+    return pred, scale
 
 
 def _box_iou(a: Array, b: Array) -> Array:
     lo = np.maximum(a[:, :2], b[:, :2])
     hi = np.minimum(a[:, 2:], b[:, 2:])
     inter = np.prod(np.clip(hi - lo, 0, None), axis=1)
-    area = lambda x: np.prod(np.clip(x[:, 2:] - x[:, :2], 0, None), axis=1)  # noqa: E731
+    area = lambda x: np.prod(np.clip(x[:, 2:] - x[:, :2], 0, None), axis=1)
     union = area(a) + area(b) - inter
     return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
 
@@ -204,7 +223,20 @@ def select_hand(obs: HandObservations, init: HandInit, camera: KannalaBrandt, la
     enough = bone_use.sum(1) >= 6
     med = np.nanmedian(np.where(enough[:, None], logr, 0.0), axis=1)
     dev = np.nanmedian(np.abs(np.where(enough[:, None], logr, 0.0) - med[:, None]), axis=1)
-    bone_ok = ~enough | (dev <= cfg.bone_ratio_log_tol)
+    # Proportions: each finger's length against its metacarpal, 2D over the init's projection
+    # (a consistent distortion of most bones escapes the median test above).
+    chain = []
+    for f in FINGERS:
+        meta = BONE_OF[f[0]]
+        phal = [BONE_OF[j] for j in f[1:]]
+        lk = l_kp[:, phal].sum(1) / np.maximum(l_kp[:, meta], 1e-9)
+        li = l_in[:, phal].sum(1) / np.maximum(l_in[:, meta], 1e-9)
+        use = bone_use[:, [meta, *phal]].all(1)
+        chain.append(np.where(use, np.abs(np.log(np.maximum(lk, 1e-9) / np.maximum(li, 1e-9))), np.nan))
+    chain = np.stack(chain, 1)
+    n_chain = np.isfinite(chain).sum(1)
+    prop = np.where(n_chain >= 3, np.nanmedian(np.where(n_chain[:, None] >= 3, chain, 0.0), axis=1), 0.0)
+    bone_ok = (~enough | (dev <= cfg.bone_ratio_log_tol)) & (prop <= cfg.bone_ratio_log_tol)
     failed["bone_ratio"] = detection & ~bone_ok
 
     # Depth validity and dispersion.
@@ -216,10 +248,10 @@ def select_hand(obs: HandObservations, init: HandInit, camera: KannalaBrandt, la
                    & (obs.wrist_valid_fraction >= cfg.min_valid_fraction)
                    & ~(np.isfinite(spread_d) & (spread_d > cfg.max_depth_spread_m)))
     failed["depth_validity"] = detection & np.isfinite(r) & ~depth_valid
-    med_r, mad_r = _rolling_median(np.where(depth_valid, r, np.nan), cfg.depth_window)
-    dev_r = np.abs(r - med_r)
-    tol_r = cfg.depth_max_dev_m + cfg.depth_mad_factor * 1.4826 * np.nan_to_num(mad_r)
-    consistent = ~np.isfinite(med_r) | (dev_r <= tol_r)
+    pred_r, scale_r = _local_prediction(np.where(depth_valid, r, np.nan), max(2, cfg.depth_window // 2))
+    dev_r = np.abs(r - pred_r)
+    tol_r = cfg.depth_max_dev_m + cfg.depth_mad_factor * np.nan_to_num(scale_r)
+    consistent = ~np.isfinite(pred_r) | (dev_r <= tol_r)
     failed["depth_dispersion"] = depth_valid & ~consistent
     r_init = np.linalg.norm(np.nan_to_num(J_init[:, 0]), axis=1)
     agree = ~init.valid | (np.abs(r - r_init) <= cfg.depth_init_tolerance * np.maximum(r_init, 1e-6))

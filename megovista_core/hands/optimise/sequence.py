@@ -29,11 +29,20 @@ from megovista_core.errors import InputError
 from megovista_core.geometry.so3 import so3_exp, so3_log
 from megovista_core.hands.mano_layer import HandLayer
 from megovista_core.hands.optimise.config import OptimiseConfig
-from megovista_core.hands.optimise.objective import (NUM_VARS, SIDES, ChunkProblem,
-                                                     SequenceObjective, prepare_layers)
+from megovista_core.hands.optimise.objective import (
+    NUM_VARS,
+    SIDES,
+    ChunkProblem,
+    SequenceObjective,
+    prepare_layers,
+)
 from megovista_core.hands.optimise.observations import HandInit, SequenceObservations
-from megovista_core.hands.optimise.result import (ChunkRecord, ConvergenceRecord, HandSequence,
-                                                  SequenceResult)
+from megovista_core.hands.optimise.result import (
+    ChunkRecord,
+    ConvergenceRecord,
+    HandSequence,
+    SequenceResult,
+)
 from megovista_core.hands.optimise.selection import HandSelection, select_observations
 from megovista_core.hands.optimise.solver import solve, solve_lbfgs
 from megovista_core.labels.trajectory import PoseTrajectory
@@ -224,7 +233,7 @@ def _problem(hands: list[_Hand], frames_by_side: list[np.ndarray], x0: list[np.n
     frames = cat["frame"].astype(np.int64)
     Rc = np.swapaxes(R[frames], 1, 2)
     tc = -np.einsum("nij,nj->ni", Rc, t[frames])
-    T_ = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), dtype=dtype)  # noqa: E731
+    T_ = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), dtype=dtype)
     P = np.concatenate(pairs).astype(np.int64) if pairs else np.zeros((0, 2), np.int64)
     Q = np.concatenate(triplets).astype(np.int64) if triplets else np.zeros((0, 3), np.int64)
     return ChunkProblem(
@@ -239,9 +248,49 @@ def _problem(hands: list[_Hand], frames_by_side: list[np.ndarray], x0: list[np.n
         cam_params=T_(calibration.mid.model.params), dt=dt)
 
 
+def build_problem(observations: SequenceObservations, init: dict[str, HandInit],
+                  world_from_rig: PoseTrajectory, calibration: RigCalibration,
+                  layers: dict[str, HandLayer], config: OptimiseConfig | None = None,
+                  frames: tuple[int, int] | None = None) -> tuple[SequenceObjective, ChunkProblem]:
+    """The objective of one stretch of frames, as :func:`optimise_sequence` would solve it
+    (selection, tracks, warm start; ``betas`` from the initialisation; every slot free).
+
+    For benchmarks and tests of the solvers.
+
+    Args:
+        observations, init, world_from_rig, calibration, layers, config: as
+            :func:`optimise_sequence`.
+        frames: [start, stop) frame range (default: all frames).
+
+    Returns:
+        (objective, problem).
+    """
+    config = config or OptimiseConfig()
+    cs, sc = config.selection, config.solver
+    dtype = torch.float64 if sc.dtype == "float64" else torch.float32
+    T = len(observations)
+    a, b = frames if frames is not None else (0, T)
+    dt = observations.frame_period_s
+    np_layers = dict(zip(SIDES, prepare_layers(layers, torch.float64)))
+    has_head, R, t = _head_poses(observations, world_from_rig)
+    sel = select_observations(observations, init, calibration.mid.model, np_layers, cs)
+    betas = np.stack([init[s].betas for s in SIDES])
+    hands = []
+    for s in SIDES:
+        track, _ = _tracks(sel[s].observed, has_head, cs.max_gap_frames, cs.min_track_frames)
+        warm, wrist, _ = _warm_start(init[s], np_layers[s], R, t, track, betas[SIDES.index(s)],
+                                     sc.warm_smooth_s / dt)
+        hands.append(_Hand(track, warm, wrist, sel[s]))
+    fr = [np.arange(a, b)[h.track[a:b] >= 0] for h in hands]
+    prob = _problem(hands, fr, [h.warm[f] for h, f in zip(hands, fr)],
+                    [np.ones(len(f), bool) for f in fr], observations, init, R, t, betas, betas,
+                    calibration, dt, dtype)
+    return SequenceObjective(prob, prepare_layers(layers, dtype), config), prob
+
+
 def optimise_sequence(observations: SequenceObservations, init: dict[str, HandInit],
                       world_from_rig: PoseTrajectory, calibration: RigCalibration,
-                      layers: dict[str, HandLayer], config: OptimiseConfig = OptimiseConfig(),
+                      layers: dict[str, HandLayer], config: OptimiseConfig | None = None,
                       progress: Progress | None = None) -> SequenceResult:
     """Optimise both wearer hands jointly over the whole episode.
 
@@ -253,7 +302,7 @@ def optimise_sequence(observations: SequenceObservations, init: dict[str, HandIn
         calibration: the rig calibration (its MID camera is used).
         layers: side -> hand layer (``builtin_hand_layer(side)`` or an official MANO layer);
             the caller's modules are not modified.
-        config: weights, limits, selection and solver settings.
+        config: weights, limits, selection and solver settings (default: ``OptimiseConfig()``).
         progress: ``(fraction, message)`` callback.
 
     Returns:
@@ -263,6 +312,7 @@ def optimise_sequence(observations: SequenceObservations, init: dict[str, HandIn
         InputError: inconsistent inputs (frame counts, missing hands).
     """
     t_start = time.perf_counter()
+    config = config or OptimiseConfig()
     config.validate()
     progress = progress or silent
     sc = config.solver

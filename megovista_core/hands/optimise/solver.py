@@ -27,7 +27,11 @@ from scipy.linalg import LinAlgError, solveh_banded
 from torch import Tensor
 
 from megovista_core.hands.optimise.config import SolverConfig
-from megovista_core.hands.optimise.objective import NUM_VARS, Residual, SequenceObjective
+from megovista_core.hands.optimise.objective import (
+    NUM_VARS,
+    Residual,
+    SequenceObjective,
+)
 from megovista_core.hands.optimise.preconditioner import BandedPreconditioner
 
 # Variable scales of the L-BFGS parameterisation: orient, pose (rad), transl (m).
@@ -112,7 +116,7 @@ def solve_lbfgs(objective: SequenceObjective, config: SolverConfig, optimise_bet
     if config.precondition and len(free_idx):
         step = BandedPreconditioner(p, objective.cfg, norm).as_function()
 
-        def assemble() -> tuple[Tensor, Tensor]:  # noqa: F811 - the preconditioned variables
+        def assemble() -> tuple[Tensor, Tensor]:
             x = x0.index_put((free_idx,), x0[free_idx] + step(z))
             return x, p.betas + b
     max_iter = config.max_iterations if max_iterations is None else max_iterations

@@ -24,7 +24,11 @@ from numpy.typing import NDArray
 from megovista_core.camera.rig import RigCalibration
 from megovista_core.geometry.so3 import so3_exp, so3_log
 from megovista_core.hands.mano_layer import builtin_hand_layer
-from megovista_core.hands.optimise.observations import HandInit, HandObservations, SequenceObservations
+from megovista_core.hands.optimise.observations import (
+    HandInit,
+    HandObservations,
+    SequenceObservations,
+)
 from megovista_core.labels.trajectory import PoseTrajectory
 from megovista_core.sim.detections import DetectorModel, detect_hand
 from megovista_core.sim.episode import Episode, SimConfig
@@ -53,7 +57,7 @@ class SyntheticNoise:
     depth_sigma_m: float = 0.003
     depth_outlier_rate: float = 0.02
     depth_missing_rate: float = 0.02
-    init_pose_sigma_rad: float = 0.12
+    init_pose_sigma_rad: float = 0.18
     init_orient_sigma_rad: float = 0.05
     init_depth_sigma_m: float = 0.03
     init_lateral_sigma_m: float = 0.004
@@ -92,13 +96,17 @@ class SyntheticProblem:
     episode: Episode
 
 
-def make_problem(cfg: SimConfig, noise: SyntheticNoise = SyntheticNoise(), seed: int = 0) -> SyntheticProblem:
+def make_problem(cfg: SimConfig, noise: SyntheticNoise = SyntheticNoise(), seed: int = 0,
+                 freeze: dict[str, tuple[float, float]] | None = None) -> SyntheticProblem:
     """Build a synthetic problem from a simulated episode (no rendering).
 
     Args:
         cfg: the episode (seconds, fps, size, seed, day).
         noise: the synthetic front end's noise.
         seed: seed of the noise (the episode has its own).
+        freeze: side -> (start, stop) seconds during which that hand is held still relative
+            to its wrist (finger pose and orientation frozen, the wrist moving on): the audit's
+            frozen signature, made real.
 
     Returns:
         The problem.
@@ -117,6 +125,12 @@ def make_problem(cfg: SimConfig, noise: SyntheticNoise = SyntheticNoise(), seed:
         h = states[side]
         layer = builtin_hand_layer(side)
         betas = ep.wearer.arms[side].betas
+        if freeze and side in freeze:
+            a, b = np.searchsorted(tf, freeze[side][0]), np.searchsorted(tf, freeze[side][1])
+            h.hand_pose[a:b] = h.hand_pose[a]
+            h.global_orient[a:b] = h.global_orient[a]
+            h.joints[a:b] = layer.joints_numpy(h.global_orient[a:b], h.hand_pose[a:b], betas,
+                                               h.transl[a:b])
         jm = np.einsum("tji,tkj->tki", R, h.joints - p[:, None])
         truth[side] = HandTruth(h.global_orient, h.hand_pose, h.transl, betas, h.joints, jm)
         kp = np.zeros((T, 21, 2))

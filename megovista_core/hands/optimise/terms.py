@@ -17,7 +17,12 @@ import torch
 from torch import Tensor
 
 from megovista_core.camera.kannala_brandt_torch import project
-from megovista_core.hands.optimise.torch_geometry import bend_angles, huber_scale, safe_norm, vee_log
+from megovista_core.hands.optimise.torch_geometry import (
+    bend_angles,
+    huber_scale,
+    safe_norm,
+    vee_log,
+)
 
 
 def cost(residuals: Tensor) -> Tensor:
