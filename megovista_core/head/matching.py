@@ -62,18 +62,25 @@ def schedule(n_keyframes: int, cameras: list[str], params: MatchingParams) -> li
 
 
 def match_descriptors(da: NDArray, db: NDArray, ratio: float) -> NDArray:
-    """Mutual nearest neighbours passing the ratio test; (M, 2) index pairs."""
+    """Mutual nearest neighbours passing Lowe's ratio test; (M, 2) index pairs.
+
+    Descriptors are unit vectors (root-SIFT), so squared distances are ``2 − 2·similarity``
+    and one matrix product gives both directions.
+    """
     if len(da) < 2 or len(db) < 2:
         return np.zeros((0, 2), np.int64)
-    bf = cv2.BFMatcher(cv2.NORM_L2)
-    ab = bf.knnMatch(da, db, k=2)
-    ba = bf.match(db, da)
-    back = np.full(len(db), -1)
-    for m in ba:
-        back[m.queryIdx] = m.trainIdx
-    out = [(m[0].queryIdx, m[0].trainIdx) for m in ab
-           if len(m) == 2 and m[0].distance < ratio * m[1].distance and back[m[0].trainIdx] == m[0].queryIdx]
-    return np.asarray(out, dtype=np.int64).reshape(-1, 2)
+    S = da @ db.T
+    rows = np.arange(len(S))
+    j1 = np.argmax(S, axis=1)
+    s1 = S[rows, j1]
+    S[rows, j1] = -np.inf
+    s2 = S.max(axis=1)
+    S[rows, j1] = s1
+    back = np.argmax(S, axis=0)
+    d1 = np.sqrt(np.maximum(2.0 - 2.0 * s1, 0.0))
+    d2 = np.sqrt(np.maximum(2.0 - 2.0 * s2, 0.0))
+    ok = (d1 < ratio * d2) & (back[j1] == rows)
+    return np.stack([rows[ok], j1[ok]], axis=1).astype(np.int64)
 
 
 def epipolar_angles(ra: NDArray, rb: NDArray, R_ba: NDArray, t_ba: NDArray) -> NDArray:

@@ -151,7 +151,7 @@ def reconstruct_head(recording: Path, params: HeadParams, workdir: Path,
                 return p, mt.verify_calibrated(fa, fb, m, R, t, mp)
             return p, mt.verify_essential(fa, fb, m, mp, rng)
 
-        with ThreadPoolExecutor(params.threads) as pool:
+        with ThreadPoolExecutor(params.threads) as pool, threadpool_limits(1):
             verified = {(p.a, p.b): v for p, v in pool.map(match, pairs)}
         near = _near_features(calib, feats, verified, params.refine.near_m)
         matches = {}
