@@ -38,7 +38,8 @@ def run_demo(out: Path, seconds: float = 4.0, size: tuple[int, int] = (400, 400)
                      {"detections": episode / "detections.jsonl"}, progress_factory=progress_printer)
     publish_labels(runs, labels)
     for name, r in runs.items():
-        print(f"      {name:>7}: {'reused' if r.skipped else f'{r.manifest['wall_time_s']:.1f} s'}", flush=True)
+        took = "reused" if r.skipped else f"{r.manifest['wall_time_s']:.1f} s"
+        print(f"      {name:>7}: {took}", flush=True)
     print("[3/3] scoring the labels against the reference (DESIGN 5)", flush=True)
     result = evaluate_episode(labels, episode / "reference", episode / "truth" / "cluster_from_rig.json",
                               episode / "recording.mcap")
