@@ -9,8 +9,12 @@ finds nothing when the head pivots), and global bundle adjustment is rationed.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import pycolmap
@@ -68,6 +72,24 @@ def pipeline_options(params: MappingParams) -> pycolmap.IncrementalPipelineOptio
     return o
 
 
+@contextlib.contextmanager
+def native_log(path: Path) -> Iterator[None]:
+    """Send what native code (COLMAP, Ceres) writes to stderr into ``path`` for the block.
+
+    COLMAP logs every step at INFO level through its own logger, which Python cannot quiet;
+    the log is kept beside the stage's artifacts instead of flooding the terminal.
+    """
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with open(path, "ab") as f:
+        os.dup2(f.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
 def run_mapping(database: Path, workdir: Path, params: MappingParams,
                 input_path: Path | None = None) -> pycolmap.Reconstruction:
     """Map the keyframes; returns the model with the most registered frames.
@@ -79,8 +101,9 @@ def run_mapping(database: Path, workdir: Path, params: MappingParams,
     out.mkdir(parents=True, exist_ok=True)
     images = workdir / "images"
     images.mkdir(exist_ok=True)
-    models = pycolmap.incremental_mapping(str(database), str(images), str(out), pipeline_options(params),
-                                          input_path=str(input_path) if input_path else "")
+    with native_log(workdir / "colmap.log"):
+        models = pycolmap.incremental_mapping(str(database), str(images), str(out), pipeline_options(params),
+                                              input_path=str(input_path) if input_path else "")
     if not models:
         raise QualityError("rig mapping built no model (too few verified matches between keyframes)")
     return max(models.values(), key=lambda r: r.num_reg_frames())

@@ -94,9 +94,6 @@ def reconstruct_head(recording: Path, params: HeadParams, workdir: Path,
         InputError: the rig has fewer than two cameras.
         QualityError: the keyframes could not be mapped.
     """
-    import pycolmap
-
-    pycolmap.logging.minloglevel = 1  # COLMAP's progress chatter off; warnings and errors stay
     times: dict[str, float] = {}
     t_all = time.perf_counter()
     workdir.mkdir(parents=True, exist_ok=True)
@@ -181,7 +178,7 @@ def reconstruct_head(recording: Path, params: HeadParams, workdir: Path,
         times["mapping"] = time.perf_counter() - t0
         progress(0.55, f"mapped {recon.num_reg_frames()}/{len(kf)} keyframes")
         t0 = time.perf_counter()
-        report = refine_map(recon, params.refine)
+        report = refine_map(recon, params.refine, log=workdir / "colmap.log")
         times["refine"] = time.perf_counter() - t0
         s_seed, n_seed = seed_scale(recon, seed, ids) if seed is not None else (float("nan"), 0)
         image_keys = {v: k for k, v in ids.image_ids.items()}

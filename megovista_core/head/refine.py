@@ -11,8 +11,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from pathlib import Path
+
 import numpy as np
 import pycolmap
+
+from megovista_core.head.mapping import native_log
 
 
 @dataclass(frozen=True)
@@ -75,8 +79,11 @@ class RefineReport:
     num_points: int
 
 
-def refine_map(rec: pycolmap.Reconstruction, params: RefineParams) -> RefineReport:
-    """Clean and adjust the map in place."""
+def refine_map(rec: pycolmap.Reconstruction, params: RefineParams, log: Path | None = None) -> RefineReport:
+    """Clean and adjust the map in place (COLMAP's log goes to ``log`` when given)."""
+    if log is not None:
+        with native_log(log):
+            return refine_map(rec, params)
     near = near_points(rec, params.near_m)
     removed = 0
     if near and rec.num_points3D() - len(near) >= params.min_keep * rec.num_points3D():

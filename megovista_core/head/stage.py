@@ -17,8 +17,12 @@ def run(params: HeadParams, inputs: StageInputs, workdir: Path, progress: Progre
     result = reconstruct_head(inputs.recording, params, scratch, progress)
     write_tum(workdir / "head_trajectory.tum", result.trajectory)
     (workdir / "head.json").write_text(json.dumps(result.summary, indent=2) + "\n")
+    files = ["head_trajectory.tum", "head.json"]
+    if (scratch / "colmap.log").exists():
+        shutil.move(scratch / "colmap.log", workdir / "colmap.log")
+        files.append("colmap.log")
     shutil.rmtree(scratch, ignore_errors=True)
-    return StageResult(["head_trajectory.tum", "head.json"],
+    return StageResult(files,
                        {k: v for k, v in result.summary.items() if k not in ("keyframe_indices",)})
 
 
