@@ -10,6 +10,8 @@ keyframe poses. Working on rays keeps observations beyond 90° from an axis usab
 
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -190,7 +192,7 @@ def _interp_pose(Ra, ta, Rb, tb, alpha):
 
 def localize_sequence(n_frames: int, keyframes: list[int], key_poses: dict[int, tuple[NDArray, NDArray]],
                       key_obs: dict[tuple[int, str], KeyframeObservations], calib, cameras: list[str],
-                      gray, params: LocalizeParams, progress=None) -> SequencePoses:
+                      gray, params: LocalizeParams, progress=None, threads: int = 2) -> SequencePoses:
     """Localise every frame.
 
     Args:
@@ -201,6 +203,7 @@ def localize_sequence(n_frames: int, keyframes: list[int], key_poses: dict[int, 
         calib: the rig calibration. cameras: camera names in use.
         gray: callable ``frame index -> {camera: (H, W) uint8}``.
         params: settings. progress: optional ``(fraction, message)`` callback.
+        threads: segments localised in parallel.
     """
     R = np.tile(np.eye(3), (n_frames, 1, 1))
     t = np.zeros((n_frames, 3))
@@ -236,9 +239,12 @@ def localize_sequence(n_frames: int, keyframes: list[int], key_poses: dict[int, 
             segments.append((ka, kb, keyframes[ka] + 1, keyframes[kb] - 1))
     if last < n_frames - 1:
         segments.append((mapped[-1], None, last + 1, n_frames - 1))
-    done = 0
     total = max(1, sum(b - a + 1 for _, _, a, b in segments))
-    for ka, kb, i0, i1 in segments:
+    done = [0]
+    lock = threading.Lock()
+
+    def segment(seg: tuple[int | None, int | None, int, int]) -> None:
+        ka, kb, i0, i1 = seg
         frames = list(range(i0, i1 + 1))
         if ka is not None and kb is not None:
             mid = (i0 + i1) // 2
@@ -276,29 +282,35 @@ def localize_sequence(n_frames: int, keyframes: list[int], key_poses: dict[int, 
             else:
                 R0, t0 = key_poses[kb]
             R[i], t[i] = R0, t0
-            if obs[i]:
-                ci = np.concatenate([np.full(len(u), c) for c, u, _ in obs[i]])
-                uv = np.concatenate([u for _, u, _ in obs[i]])
-                X = np.concatenate([x for _, _, x in obs[i]])
-                rays = np.empty((len(uv), 3))
-                pa = np.empty(len(uv))
-                for c in set(ci.tolist()):
-                    sel = ci == c
-                    rays[sel], _ = models[c].unproject(uv[sel])
-                    pa[sel] = pixel_angles(models[c], uv[sel])
-                est = refine_rig_pose(R0, t0, X, rays, ci, cams_from_rig, pa, params)
-                if est.inliers.sum() >= params.min_inliers:
-                    keep = est.inliers
-                    est2 = refine_rig_pose(est.R, est.t, X[keep], rays[keep], ci[keep], cams_from_rig,
-                                           pa[keep], params)
-                    if est2.inliers.sum() >= params.min_inliers:
-                        R[i], t[i] = est2.R, est2.t
-                        status[i] = "pnp"
-                        inl[i] = int(est2.inliers.sum())
-                        rms[i] = est2.rms_px
-            done += 1
-        if progress is not None:
-            progress(done / total, f"localised {done}/{total}")
+            if not obs[i]:
+                continue
+            ci = np.concatenate([np.full(len(u), c) for c, u, _ in obs[i]])
+            uv = np.concatenate([u for _, u, _ in obs[i]])
+            X = np.concatenate([x for _, _, x in obs[i]])
+            rays = np.empty((len(uv), 3))
+            pa = np.empty(len(uv))
+            for c in set(ci.tolist()):
+                sel = ci == c
+                rays[sel], _ = models[c].unproject(uv[sel])
+                pa[sel] = pixel_angles(models[c], uv[sel])
+            est = refine_rig_pose(R0, t0, X, rays, ci, cams_from_rig, pa, params)
+            if est.inliers.sum() >= params.min_inliers:
+                keep = est.inliers
+                est2 = refine_rig_pose(est.R, est.t, X[keep], rays[keep], ci[keep], cams_from_rig, pa[keep], params)
+                if est2.inliers.sum() >= params.min_inliers:
+                    R[i], t[i] = est2.R, est2.t
+                    status[i] = "pnp"
+                    inl[i] = int(est2.inliers.sum())
+                    rms[i] = est2.rms_px
+        with lock:
+            done[0] += len(frames)
+            if progress is not None:
+                progress(done[0] / total, f"localised {done[0]}/{total}")
+
+    # Segments own disjoint frames, so they run in parallel threads (LK, decoding and the
+    # small solves release the GIL for most of their time).
+    with ThreadPoolExecutor(max(1, threads)) as pool:
+        list(pool.map(segment, segments))
     _fill_interpolated(R, t, status)
     return SequencePoses(R, t, status, inl, rms)
 

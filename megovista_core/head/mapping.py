@@ -33,10 +33,10 @@ class MappingParams:
     """
 
     init_min_tri_angle: float = 1.5
-    ba_global_frames_ratio: float = 1.4
-    ba_global_points_ratio: float = 1.4
-    ba_global_max_refinements: int = 2
-    ba_global_max_num_iterations: int = 30
+    ba_global_frames_ratio: float = 1.8
+    ba_global_points_ratio: float = 1.8
+    ba_global_max_refinements: int = 1
+    ba_global_max_num_iterations: int = 20
     ba_local_num_images: int = 6
     abs_pose_max_error: float = 4.0
     filter_max_reproj_error: float = 3.0

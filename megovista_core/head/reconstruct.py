@@ -193,7 +193,8 @@ def reconstruct_head(recording: Path, params: HeadParams, workdir: Path,
         t0 = time.perf_counter()
         with threadpool_limits(1):  # thousands of 6×6 solves: BLAS threads only cost here
             poses = localize_sequence(n, kf, m.frame_pose, key_obs, calib, cams, frames, params.localize,
-                                      progress=lambda f, msg: progress(0.6 + 0.35 * f, msg))
+                                      progress=lambda f, msg: progress(0.6 + 0.35 * f, msg),
+                                      threads=params.threads)
         times["pnp"] = time.perf_counter() - t0
         frames.close()
         R_v, p_v = invert_poses(poses.R, poses.t)  # visual_from_rig

@@ -25,14 +25,16 @@ class RefineParams:
         near_m: points seen closer than this are treated as the wearer's own (moving) body.
         min_keep: near-point removal is skipped if it would leave fewer than this fraction.
         max_error_px: observations above this after a round are dropped.
-        rounds: filter-and-adjust rounds. max_iterations: per bundle adjustment.
+        rounds: filter-and-adjust rounds. max_iterations: of the first adjustment;
+        later ones start near the optimum and get ``later_iterations``.
     """
 
     near_m: float = 0.8
     min_keep: float = 0.3
     max_error_px: float = 1.0
     rounds: int = 3
-    max_iterations: int = 50
+    max_iterations: int = 40
+    later_iterations: int = 15
 
 
 def bundle_adjust(rec: pycolmap.Reconstruction, max_iterations: int) -> None:
@@ -92,12 +94,13 @@ def refine_map(rec: pycolmap.Reconstruction, params: RefineParams, log: Path | N
                 rec.delete_point3D(pid)
                 removed += 1
     filtered = 0
-    for _ in range(params.rounds):
-        bundle_adjust(rec, params.max_iterations)
+    for r in range(params.rounds):
+        bundle_adjust(rec, params.max_iterations if r == 0 else params.later_iterations)
         obs = pycolmap.ObservationManager(rec)
         n = obs.filter_points3D_with_large_reprojection_error(params.max_error_px, set(rec.point3D_ids()))
         filtered += int(n)
         if n == 0:
             break
-    bundle_adjust(rec, params.max_iterations)
+    else:
+        bundle_adjust(rec, params.later_iterations)
     return RefineReport(removed, filtered, float(rec.compute_mean_reprojection_error()), rec.num_points3D())
