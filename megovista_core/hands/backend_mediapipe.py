@@ -47,6 +47,8 @@ class MediaPipeParams:
         duplicate_radius: two hands whose mean keypoint distance is below this fraction of
             the larger box diagonal are one hand.
         box_margin: the box around the keypoints grows by this fraction of its size.
+        clahe: equalise each view's contrast (CLAHE on luminance) before detection — for dim
+            footage such as headset SLAM cameras.
     """
 
     layout: ViewLayout = field(default_factory=ViewLayout)
@@ -57,6 +59,7 @@ class MediaPipeParams:
     max_hands_per_view: int = 4
     duplicate_radius: float = 0.25
     box_margin: float = 0.1
+    clahe: bool = False
 
 
 def _solution(params: MediaPipeParams, static: bool, max_hands: int) -> Any:
@@ -107,6 +110,18 @@ def run_solution(solution: Any, image_bgr: NDArray[np.uint8]) -> list[ViewHand]:
         side = "right" if c.label.lower() == "left" else "left"
         out.append(ViewHand(uv, side, float(c.score)))
     return out
+
+
+_CLAHE = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(4, 4))
+
+
+def equalize(img: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """Contrast-limited histogram equalisation of the luminance (gray or BGR in, same out)."""
+    if img.ndim == 2:
+        return _CLAHE.apply(img)
+    lab = cv2.cvtColor(img, cv2.COLOR_BGR2LAB)
+    lab[..., 0] = _CLAHE.apply(lab[..., 0])
+    return cv2.cvtColor(lab, cv2.COLOR_LAB2BGR)
 
 
 def box_of(uv: Array, valid: NDArray[np.bool_], width: int, height: int, margin: float) -> Array:
@@ -192,6 +207,8 @@ class MediaPipeDetector:
         cands: list[tuple[HandDetection, float]] = []
         for view, sol in zip(self.views, self._solutions):
             img = view.render(image, m)
+            if self.params.clahe:
+                img = equalize(img)
             for h in run_solution(sol, img):
                 uv, ok = view.to_fisheye(h.uv, m)
                 inside_view = np.all((h.uv >= -0.5) & (h.uv < view.size - 0.5), axis=1)
@@ -225,5 +242,5 @@ class PerspectiveLandmarker:
         self.close()
 
 
-__all__ = ["MediaPipeDetector", "MediaPipeParams", "PerspectiveLandmarker", "ViewHand", "box_of",
+__all__ = ["MediaPipeDetector", "MediaPipeParams", "PerspectiveLandmarker", "ViewHand", "box_of", "equalize",
            "merge_duplicates", "run_solution"]

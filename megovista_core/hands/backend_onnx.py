@@ -71,7 +71,7 @@ def open_session(path: str | Path, threads: int = 0):  # -> onnxruntime.Inferenc
         opts.intra_op_num_threads = threads
     try:
         return ort.InferenceSession(str(p), opts, providers=["CPUExecutionProvider"])
-    except Exception as e:  # onnxruntime raises its own exception types
+    except Exception as e:  # noqa: BLE001 - onnxruntime raises its own exception types
         raise InputError(f"{p} is not a loadable ONNX model: {e}", topic=str(p), rule=CONTRACT) from None
 
 

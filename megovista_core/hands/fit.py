@@ -79,7 +79,7 @@ class FitParams:
             where a wrist range is known.
     """
 
-    iterations: int = 30
+    iterations: int = 20
     robust_fraction: float = 0.03
     w_prior: float = 0.02
     prior_sigma_deg: float = 35.0
@@ -102,6 +102,8 @@ class FitResult:
         joints: (N, 21, 3) joints in the camera frame, metres, DESIGN 4.5 order.
         residual_px: (N,) confidence-weighted RMS 2D residual, pixels.
         objective: (N,) final objective value.
+        median_residual_px: (N,) median 2D residual over the used keypoints, pixels (robust
+            to the odd outlier keypoint, for accepting a fit).
     """
 
     global_orient: Array
@@ -111,6 +113,7 @@ class FitResult:
     joints: Array
     residual_px: Array
     objective: Array
+    median_residual_px: Array = None  # type: ignore[assignment]
 
 
 def right_jacobian(w: Array) -> Array:
@@ -280,7 +283,7 @@ def fit_hands(layer: HandLayer, model: KannalaBrandt, keypoints: Array, R_init: 
     if N == 0:
         z = np.zeros(0)
         return FitResult(np.zeros((0, 3)), np.zeros((0, 45)), np.zeros((0, NUM_BETAS)), np.zeros((0, 3)),
-                         np.zeros((0, 21, 3)), z, z)
+                         np.zeros((0, 21, 3)), z, z, z)
     K = int(R_init.shape[1])
     B = N * K
     sk = _Skeleton(layer)
@@ -329,8 +332,12 @@ def fit_hands(layer: HandLayer, model: KannalaBrandt, keypoints: Array, R_init: 
     transl = wrist - (sk.rest[None, 0] + np.einsum("bk,kc->bc", betas, sk.dirs[:, 0]))
     with torch.no_grad():
         joints = layer.joints_numpy(go, pose, betas, transl)
+    uvp, okp = model.project(joints)
+    d = np.linalg.norm(uvp - kp[:, :, :2], axis=2)
+    used = okp & (kp[:, :, 2] >= params.min_conf)
+    med = np.array([np.median(d[i][used[i]]) if used[i].any() else np.inf for i in range(N)])
     return FitResult(go, pose, betas, transl, joints, rms.reshape(N, K)[np.arange(N), best],
-                     tot[np.arange(N), best])
+                     tot[np.arange(N), best], med)
 
 
 __all__ = ["FitParams", "FitResult", "RELAXED_DEG", "fit_hands", "right_jacobian"]

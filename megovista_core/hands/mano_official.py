@@ -63,6 +63,7 @@ _ALLOWED = {
     ("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.numeric", "_frombuffer"),
     ("numpy._core.numeric", "_frombuffer"), ("builtins", "slice"), ("copy_reg", "_reconstructor"),
     ("copyreg", "_reconstructor"), ("__builtin__", "object"), ("builtins", "object"),
+    ("_codecs", "encode"), ("builtins", "set"), ("__builtin__", "set"),
 }
 _SPARSE = {"csc_matrix", "csr_matrix", "coo_matrix", "csc_array", "csr_array", "coo_array"}
 

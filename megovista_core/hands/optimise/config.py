@@ -183,16 +183,27 @@ class SolverConfig:
             the largest scaled step) is below this.
         tolerance_grad: stop when the largest gradient component is below this.
         history_size: L-BFGS memory.
-        precondition: L-BFGS in variables preconditioned by the banded approximate Hessian
-            (otherwise merely scaled).
+        precondition: L-BFGS in preconditioned variables (otherwise merely scaled).
+        preconditioner: ``"gauss_newton"`` (the exact per-slot Gauss–Newton blocks and the
+            temporal stencils, :mod:`~megovista_core.hands.optimise.gn_preconditioner`) or
+            ``"kinds"`` (per variable kind, data curvature from typical lever arms,
+            :mod:`~megovista_core.hands.optimise.preconditioner`).
+        relinearise_iterations: with ``gauss_newton``, L-BFGS iterations before the
+            preconditioner is rebuilt at the current solution (0: never).
         lm_lambda: initial Levenberg–Marquardt damping (relative to the diagonal).
         warm_smooth_s: Gaussian σ (seconds) of the temporal smoothing of the warm start along
             each track (0: the raw per-frame initialisation).
         shape_pass: estimate ``betas`` first on a subsample of frames (then hold them fixed).
         shape_pass_frames: most frames of that pass.
         shape_pass_iterations: L-BFGS iterations of that pass.
+        shape_pass_window: that pass takes its frames as runs of this many consecutive ones,
+            spread over the episode, with the temporal terms inside each run (a finger pose
+            cannot then absorb a wrong shape frame by frame); 1: isolated frames, no temporal
+            terms.
         dtype: ``"float64"`` or ``"float32"``.
-        threads: torch threads while solving (0: leave torch's setting).
+        threads: torch (intra-op) and BLAS threads while solving (0: leave them as they are).
+            The solve is thousands of small tensor operations per evaluation: on a shared
+            2-core machine one thread is several times faster than two.
     """
 
     method: str = "lbfgs"
@@ -205,13 +216,16 @@ class SolverConfig:
     tolerance_grad: float = 1e-7
     history_size: int = 20
     precondition: bool = True
+    preconditioner: str = "gauss_newton"
+    relinearise_iterations: int = 25
     lm_lambda: float = 1e-3
     warm_smooth_s: float = 0.05
     shape_pass: bool = True
     shape_pass_frames: int = 240
     shape_pass_iterations: int = 100
+    shape_pass_window: int = 30
     dtype: str = "float64"
-    threads: int = 0
+    threads: int = 1
 
 
 @dataclass(frozen=True)
@@ -254,6 +268,9 @@ class OptimiseConfig:
         if s.max_iterations < 1:
             raise InputError("max_iterations must be >= 1", field="solver.max_iterations",
                              rule="bounded, positive")
+        if s.preconditioner not in ("gauss_newton", "kinds"):
+            raise InputError(f"unknown preconditioner {s.preconditioner!r}",
+                             field="solver.preconditioner", rule="gauss_newton or kinds")
         if s.dtype not in ("float64", "float32"):
             raise InputError("dtype must be float64 or float32", field="solver.dtype",
                              rule="float64 or float32")

@@ -157,6 +157,52 @@ class SequenceObjective:
         return torch.cat(out, 0)
 
     # ------------------------------------------------------------------ residuals
+    def _slot_terms(self, J: Tensor, pose: Tensor, anat: Tensor) -> list[Residual]:
+        """The terms whose rows depend on one slot only (observations, priors, barriers).
+
+        Args:
+            J: (N, 21, 3) world joints. pose: (N, 45) finger pose. anat: (N, 15, 3) its
+                anatomical angles.
+        """
+        p, w, sc = self.p, self.cfg.weights, self.cfg.scales
+        out: list[Residual] = []
+        slot = self.slots
+
+        def add(name: str, r: Tensor) -> None:
+            weight = getattr(w, name)
+            if weight > 0 and r.shape[0] > 0:
+                out.append(Residual(name, (r * weight ** 0.5).reshape(r.shape[0], -1), slot))
+
+        add("reproj", terms.reprojection_residuals(J, p.cam_R, p.cam_t, p.cam_params, p.keypoints,
+                                                   p.kp_weight, p.box_scale, sc.reproj,
+                                                   sc.reproj_huber))
+        add("sdepth", terms.depth_residuals(J[:, 0], p.cam_R, p.cam_t, p.range_m, p.range_weight,
+                                            sc.sdepth_m, sc.sdepth_huber))
+        add("pose", terms.pose_residuals(pose, p.pose_init, p.pose_weight, sc.pose_rad))
+        add("rom", terms.rom_residuals(anat, self.rom_lo, self.rom_hi, sc.barrier_rad))
+        if w.bend > 0:
+            bends = [terms.bend_residuals(J[sl], SIDES[s], self.flex_lo, self.flex_hi, self.lat_lo,
+                                          self.lat_hi, sc.barrier_rad)
+                     for s, sl in p.side_slices()]
+            if bends:
+                add("bend", torch.cat(bends, 0))
+        return out
+
+    def slot_residuals(self, x: Tensor, betas: Tensor | None = None) -> Tensor:
+        """(N, m) the rows of every per-slot term (reprojection, depth, pose, ROM, bend) side by
+        side: row n depends on slot n's variables (and its hand's ``betas``) only, so one
+        forward-mode pass per variable gives all the slots' Jacobian blocks at once.
+
+        Args:
+            x: (N, 51) slot variables. betas: (2, 10) (default: the problem's).
+        """
+        betas = self.p.betas if betas is None else betas
+        pose = x[:, 3:48]
+        rows = self._slot_terms(self.joints(x, betas), pose, self.anatomical(pose))
+        if not rows:
+            return x.new_zeros((x.shape[0], 0))
+        return torch.cat([r.values for r in rows], 1)
+
     def residuals(self, x: Tensor, betas: Tensor | None = None,
                   with_shape: bool = True) -> list[Residual]:
         """Every term's residuals at ``x`` (N, 51) and ``betas`` (2, 10).
@@ -175,28 +221,14 @@ class SequenceObjective:
         orient, pose = x[:, 0:3], x[:, 3:48]
         J = self.joints(x, betas)
         wrist = J[:, 0]
-        out: list[Residual] = []
-        slot = self.slots
+        anat = self.anatomical(pose)
+        out = self._slot_terms(J, pose, anat)
 
         def add(name: str, r: Tensor, window: Tensor) -> None:
             weight = getattr(w, name)
             if weight > 0 and r.shape[0] > 0:
                 out.append(Residual(name, (r * weight ** 0.5).reshape(r.shape[0], -1), window))
 
-        add("reproj", terms.reprojection_residuals(J, p.cam_R, p.cam_t, p.cam_params, p.keypoints,
-                                                   p.kp_weight, p.box_scale, sc.reproj,
-                                                   sc.reproj_huber), slot)
-        add("sdepth", terms.depth_residuals(wrist, p.cam_R, p.cam_t, p.range_m, p.range_weight,
-                                            sc.sdepth_m, sc.sdepth_huber), slot)
-        add("pose", terms.pose_residuals(pose, p.pose_init, p.pose_weight, sc.pose_rad), slot)
-        anat = self.anatomical(pose)
-        add("rom", terms.rom_residuals(anat, self.rom_lo, self.rom_hi, sc.barrier_rad), slot)
-        if w.bend > 0:
-            bends = [terms.bend_residuals(J[sl], SIDES[s], self.flex_lo, self.flex_hi, self.lat_lo,
-                                          self.lat_hi, sc.barrier_rad)
-                     for s, sl in p.side_slices()]
-            if bends:
-                add("bend", torch.cat(bends, 0), slot)
         if p.pairs.shape[0] or p.triplets.shape[0]:
             Rot = axis_angle_to_matrix(orient)
         if p.triplets.shape[0]:

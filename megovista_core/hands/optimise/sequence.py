@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 
 from megovista_core.camera.rig import RigCalibration
 from megovista_core.errors import InputError
@@ -184,6 +185,20 @@ def _smooth_track(x: np.ndarray, w: np.ndarray, sigma: float) -> np.ndarray:
     return out
 
 
+def _shape_frames(hand: _Hand, count: int, window: int) -> np.ndarray:
+    """The shape pass' frames of one hand: ``count`` of its observed track frames, spread over
+    the episode, as runs of ``window`` consecutive ones (single frames for ``window`` <= 1)."""
+    f = np.nonzero((hand.track >= 0) & hand.sel.observed & np.isfinite(hand.warm).all(1))[0]
+    count = max(1, count)
+    if len(f) <= count:
+        return f
+    if window <= 1:
+        return f[np.linspace(0, len(f) - 1, count).astype(int)]
+    n = max(1, count // window)
+    starts = np.linspace(0, len(f) - window, n).astype(int)
+    return np.unique(np.concatenate([f[a:a + window] for a in starts]))
+
+
 def _chunks(T: int, size: int, overlap: int) -> list[tuple[int, int]]:
     """[start, stop) windows covering T frames, consecutive ones sharing ``overlap`` frames."""
     if T <= size:
@@ -329,8 +344,10 @@ def optimise_sequence(observations: SequenceObservations, init: dict[str, HandIn
     if sc.threads > 0:
         torch.set_num_threads(sc.threads)
     try:
-        return _optimise(observations, init, world_from_rig, calibration, layers, config,
-                         progress, dtype, t_start)
+        # Thousands of small tensor ops and banded LAPACK calls: extra BLAS threads only cost.
+        with threadpool_limits(sc.threads if sc.threads > 0 else None):
+            return _optimise(observations, init, world_from_rig, calibration, layers, config,
+                             progress, dtype, t_start)
     finally:
         torch.set_num_threads(old_threads)
 
@@ -362,16 +379,12 @@ def _optimise(obs: SequenceObservations, init: dict[str, HandInit], world_from_r
             record.skipped_tracks += dropped
 
     warm_all()
-    # Shape pass: betas from a subsample of frames (no temporal terms), then held fixed.
+    # Shape pass: betas from a subsample of frames, then held fixed.
     if sc.shape_pass and any((h.track >= 0).any() for h in hands):
-        frames = []
-        for h in hands:
-            f = np.nonzero((h.track >= 0) & h.sel.observed & np.isfinite(h.warm).all(1))[0]
-            k = max(1, sc.shape_pass_frames // 2)
-            frames.append(f[np.linspace(0, len(f) - 1, min(k, len(f))).astype(int)] if len(f) else f)
+        frames = [_shape_frames(h, sc.shape_pass_frames // 2, sc.shape_pass_window) for h in hands]
         prob = _problem(hands, frames, [h.warm[f] for h, f in zip(hands, frames)],
                         [np.ones(len(f), bool) for f in frames], obs, init, R, t, betas, betas_init,
-                        calibration, dt, dtype, temporal=False)
+                        calibration, dt, dtype, temporal=sc.shape_pass_window > 1)
         _, b, rec = solve_lbfgs(SequenceObjective(prob, solve_layers, config), sc, optimise_betas=True,
                                max_iterations=sc.shape_pass_iterations)
         record.shape_pass = rec

@@ -32,6 +32,7 @@ from megovista_core.hands.optimise.objective import (
     Residual,
     SequenceObjective,
 )
+from megovista_core.hands.optimise.gn_preconditioner import GaussNewtonPreconditioner
 from megovista_core.hands.optimise.preconditioner import BandedPreconditioner
 
 # Variable scales of the L-BFGS parameterisation: orient, pose (rad), transl (m).
@@ -88,6 +89,15 @@ def solve_lbfgs(objective: SequenceObjective, config: SolverConfig, optimise_bet
                 max_iterations: int | None = None) -> tuple[Tensor, Tensor, SolveRecord]:
     """L-BFGS with a strong-Wolfe line search (see the module docstring).
 
+    The cost is divided by its value at the start, so ``tolerance_change`` is relative to it;
+    with a preconditioner the variables are in units of the (approximate) posterior spread, so
+    ``tolerance_grad`` bounds the decrease any single direction still offers
+    (``½ g²`` of the normalised cost). With the Gauss–Newton preconditioner, a solve that
+    runs in rounds of at most ``relinearise_iterations`` L-BFGS iterations; a round that
+    ends on that bound is re-linearised where it stopped and continued (a Gauss–Newton outer
+    loop around preconditioned L-BFGS, for solves that move far, such as the shape pass),
+    all within ``max_iterations``.
+
     Args:
         objective: the chunk's objective.
         config: solver settings.
@@ -96,58 +106,94 @@ def solve_lbfgs(objective: SequenceObjective, config: SolverConfig, optimise_bet
     """
     t0 = time.perf_counter()
     p = objective.p
-    x0 = p.x0.detach()
     free_idx = torch.nonzero(p.free)[:, 0]
-    D = torch.as_tensor(_SCALE, dtype=x0.dtype)
-    z = torch.zeros((len(free_idx), NUM_VARS), dtype=x0.dtype, requires_grad=True)
-    params = [z]
-    b = torch.zeros_like(p.betas, requires_grad=True)
-    if optimise_betas:
-        params.append(b)
-
-    def assemble() -> tuple[Tensor, Tensor]:
-        x = x0.index_put((free_idx,), x0[free_idx] + z * D)
-        return x, p.betas + b
-
+    n_free = len(free_idx)
+    max_iter = config.max_iterations if max_iterations is None else max_iterations
+    max_eval = max(config.max_evaluations, max_iter + 1)
+    x_lin, b_lin = p.x0.detach().clone(), p.betas.detach().clone()
     with torch.no_grad():
-        c0 = float(objective.cost(*assemble()))
-    # The cost is normalised by its start value, so the tolerances are relative.
+        c0 = float(objective.cost(x_lin, b_lin))
     norm = 1.0 / max(c0, 1e-300)
-    if config.precondition and len(free_idx):
-        step = BandedPreconditioner(p, objective.cfg, norm).as_function()
+    gauss_newton = config.precondition and config.preconditioner == "gauss_newton"
+    per_round = config.relinearise_iterations if gauss_newton and config.relinearise_iterations > 0 else max_iter
+    n_iter = n_eval = 0
+    stop = "max_iterations"
+    while n_iter < max_iter and n_eval < max_eval - 1:
+        assemble, params = _parameterisation(objective, config, x_lin, b_lin, free_idx, norm,
+                                             optimise_betas, gauss_newton)
+        cap = min(per_round, max_iter - n_iter)
+        ev_left = max_eval - n_eval
+        opt = torch.optim.LBFGS(params, lr=1.0, max_iter=cap, max_eval=ev_left,
+                                history_size=config.history_size,
+                                tolerance_grad=config.tolerance_grad,
+                                tolerance_change=config.tolerance_change,
+                                line_search_fn="strong_wolfe")
+
+        def closure() -> Tensor:
+            opt.zero_grad()
+            c = objective.cost(*assemble()) * norm
+            c.backward()
+            return c
+
+        if not (n_free or optimise_betas):
+            stop = "nothing_free"
+            break
+        opt.step(closure)
+        state = opt.state[opt.param_groups[0]["params"][0]]
+        k_iter, k_eval = int(state.get("n_iter", 0)), int(state.get("func_evals", 0))
+        n_iter, n_eval = n_iter + k_iter, n_eval + k_eval
+        with torch.no_grad():
+            x_lin, b_lin = (v.detach() for v in assemble())
+        if k_eval >= ev_left:
+            stop = "max_evaluations"
+            break
+        if k_iter >= cap:
+            stop = "max_iterations"
+            continue  # the round's bound: re-linearise here and go on (within max_iter)
+        g = state.get("prev_flat_grad")
+        stop = ("tolerance_grad" if g is None or float(g.abs().max()) <= config.tolerance_grad
+                else "tolerance_change")
+        break
+    x, betas = x_lin, b_lin
+    with torch.no_grad():
+        c1 = float(objective.cost(x, betas)) if n_iter else c0
+    converged = stop.startswith("tolerance") or stop == "nothing_free"
+    rec = SolveRecord("lbfgs", n_iter, n_eval, c0, c1, objective.term_costs(x, betas), converged,
+                      stop, time.perf_counter() - t0, p.num_slots, n_free)
+    return x, betas, rec
+
+
+def _parameterisation(objective: SequenceObjective, config: SolverConfig, x_lin: Tensor,
+                      b_lin: Tensor, free_idx: Tensor, norm: float, optimise_betas: bool,
+                      gauss_newton: bool):
+    """The L-BFGS variables and ``assemble() -> (x, betas)`` around ``(x_lin, b_lin)``."""
+    dtype = x_lin.dtype
+    n_free = len(free_idx)
+    z = torch.zeros((n_free, NUM_VARS), dtype=dtype, requires_grad=True)
+    if gauss_newton and n_free:
+        pre = GaussNewtonPreconditioner(objective, x_lin, b_lin, norm, with_betas=optimise_betas)
+        step = pre.as_function()
+        zb = torch.zeros(pre.num_betas, dtype=dtype, requires_grad=optimise_betas)
 
         def assemble() -> tuple[Tensor, Tensor]:
-            x = x0.index_put((free_idx,), x0[free_idx] + step(z))
-            return x, p.betas + b
-    max_iter = config.max_iterations if max_iterations is None else max_iterations
-    opt = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter,
-                            max_eval=max(config.max_evaluations, max_iter + 1),
-                            history_size=config.history_size,
-                            tolerance_grad=config.tolerance_grad,
-                            tolerance_change=config.tolerance_change,
-                            line_search_fn="strong_wolfe")
+            dx, db = step(z, zb)
+            x = x_lin.index_put((free_idx,), x_lin[free_idx] + dx)
+            return x, (b_lin + db.reshape(b_lin.shape)) if optimise_betas else b_lin
 
-    def closure() -> Tensor:
-        opt.zero_grad()
-        c = objective.cost(*assemble()) * norm
-        c.backward()
-        return c
+        return assemble, [z, zb] if optimise_betas else [z]
+    b = torch.zeros_like(b_lin, requires_grad=True)
+    params = [z, b] if optimise_betas else [z]
+    if config.precondition and n_free:
+        move = BandedPreconditioner(objective.p, objective.cfg, norm).as_function()
+    else:
+        D = torch.as_tensor(_SCALE, dtype=dtype)
+        move = lambda v: v * D  # noqa: E731
 
-    if len(free_idx) or optimise_betas:
-        opt.step(closure)
-    state = opt.state[opt.param_groups[0]["params"][0]]
-    n_iter = int(state.get("n_iter", 0))
-    n_eval = int(state.get("func_evals", 0))
-    with torch.no_grad():
-        x, betas = assemble()
-        x, betas = x.detach(), betas.detach()
-        c1 = float(objective.cost(x, betas))
-    converged = n_iter < max_iter and n_eval < max(config.max_evaluations, max_iter + 1)
-    reason = "tolerance" if converged else (
-        "max_iterations" if n_iter >= max_iter else "max_evaluations")
-    rec = SolveRecord("lbfgs", n_iter, n_eval, c0, c1, objective.term_costs(x, betas), converged,
-                      reason, time.perf_counter() - t0, p.num_slots, len(free_idx))
-    return x, betas, rec
+    def assemble() -> tuple[Tensor, Tensor]:
+        x = x_lin.index_put((free_idx,), x_lin[free_idx] + move(z))
+        return x, b_lin + b
+
+    return assemble, params
 
 
 # ---------------------------------------------------------------------------- Gauss–Newton
