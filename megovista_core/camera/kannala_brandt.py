@@ -13,6 +13,7 @@ past it the mapping folds back and cannot be inverted; those points and pixels a
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -101,10 +102,16 @@ class KannalaBrandt:
         """COLMAP ``OPENCV_FISHEYE`` parameter vector ``[fx, fy, cx, cy, k1, k2, k3, k4]``."""
         return np.array([self.fx, self.fy, self.cx, self.cy, *self.k])
 
-    @property
+    @functools.cached_property
     def theta_max(self) -> float:
-        """Largest valid angle from the optical axis, radians."""
+        """Largest valid angle from the optical axis, radians (computed once per model)."""
         return max_valid_angle(self.k)
+
+    @functools.cached_property
+    def _radius_table(self) -> tuple[Array, Array]:
+        """``(θ grid, r(θ))`` on ``[0, θ_max]``, where r increases monotonically."""
+        grid = np.linspace(0.0, self.theta_max, _TABLE_SIZE)
+        return grid, _poly(grid, self.k)
 
     def radius(self, theta: Array) -> Array:
         """Distorted normalised radius ``r(θ)``."""
@@ -135,8 +142,7 @@ class KannalaBrandt:
         rc = np.clip(np.where(valid, r, 0.0), 0.0, rmax)
         # Bracket and start from a table of r on [0, θ_max], where r increases monotonically:
         # Newton then starts within one cell of the root (θ = r is far off for steep lenses).
-        grid = np.linspace(0.0, tmax, _TABLE_SIZE)
-        rg = _poly(grid, self.k)
+        grid, rg = self._radius_table
         i = np.clip(np.searchsorted(rg, rc, side="right") - 1, 0, _TABLE_SIZE - 2)
         lo, hi = grid[i], grid[i + 1]
         span = rg[i + 1] - rg[i]

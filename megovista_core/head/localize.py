@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from megovista_core.geometry.so3 import hat, so3_exp
+from megovista_core.geometry.so3 import so3_exp
 
 
 @dataclass(frozen=True)
@@ -65,6 +65,10 @@ def refine_rig_pose(R: NDArray, t: NDArray, X: NDArray, rays: NDArray, cam_idx: 
                     params: LocalizeParams) -> PoseEstimate:
     """Refine ``rig_from_world`` from 2D–3D correspondences of a generalised camera.
 
+    Residuals are the tangent-plane (≈ angular) errors of the predicted rays against the
+    observed ones; Jacobians use the tangent basis of the observed ray, which is exact at the
+    solution and keeps each iteration to a few vectorised products.
+
     Args:
         R, t: initial ``rig_from_world``.
         X: (N, 3) world points. rays: (N, 3) observed unit rays in their cameras.
@@ -73,27 +77,29 @@ def refine_rig_pose(R: NDArray, t: NDArray, X: NDArray, rays: NDArray, cam_idx: 
         pixel_angle: (N,) angular size of a pixel at each observation (rad) for thresholds.
         params: robust-refinement settings.
     """
-    Rc = np.stack([c[0] for c in cams_from_rig])[cam_idx]
+    Rcs = np.stack([c[0] for c in cams_from_rig])
     tc = np.stack([c[1] for c in cams_from_rig])[cam_idx]
-    B = tangent_basis(rays)
+    B = tangent_basis(rays)                                   # (N, 2, 3) in the camera frame
+    Rc = Rcs[cam_idx]
+    BR = np.einsum("nkj,nji->nki", B, Rc)                     # the basis expressed in the rig frame
+    offset = np.einsum("nji,nj->ni", Rc, tc)                  # Rcᵀ tc: p_cam = Rc (p_rig + offset)
     huber = params.huber_px * pixel_angle
     R = R.copy()
     t = t.copy()
     for _ in range(params.iterations):
         p_rig = X @ R.T + t
-        p_cam = np.einsum("nij,nj->ni", Rc, p_rig) + tc
-        norm = np.linalg.norm(p_cam, axis=1)
-        u = p_cam / norm[:, None]
-        e = np.einsum("nkj,nj->nk", B, u)                    # (N, 2) tangent-plane error (rad)
-        # d e / d (δθ, δt): Bᵀ (I − uuᵀ)/|p| R_c [−[p_rig]×, I]
-        P = (np.eye(3)[None] - u[:, :, None] * u[:, None, :]) / norm[:, None, None]
-        BP = np.einsum("nkj,nji->nki", B, P)
-        BPR = np.einsum("nki,nij->nkj", BP, Rc)
-        J = np.concatenate([-np.einsum("nkj,nji->nki", BPR, hat(p_rig)), BPR], axis=2)  # (N,2,6)
+        q = p_rig + offset
+        norm = np.linalg.norm(q, axis=1)
+        e = np.einsum("nkj,nj->nk", BR, q) / norm[:, None]     # (N, 2) tangent-plane error
+        # d e / d(δθ, δt) with a left perturbation of rig_from_world: δp_rig = −[p_rig]× δθ + δt.
+        Jt = BR / norm[:, None, None]                          # (N, 2, 3)
+        Jr = -np.cross(Jt, p_rig[:, None, :])                  # row b: −(b × p)
+        J = np.concatenate([Jr, Jt], axis=2).reshape(-1, 6)    # (2N, 6)
         r = np.linalg.norm(e, axis=1)
-        w = np.where(r <= huber, 1.0, huber / np.maximum(r, 1e-15))
-        H = np.einsum("n,nki,nkj->ij", w, J, J)
-        g = np.einsum("n,nki,nk->i", w, J, e)
+        w = np.repeat(np.where(r <= huber, 1.0, huber / np.maximum(r, 1e-15)), 2)
+        Jw = J * w[:, None]
+        H = Jw.T @ J
+        g = Jw.T @ e.reshape(-1)
         try:
             delta = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
         except np.linalg.LinAlgError:
@@ -103,7 +109,7 @@ def refine_rig_pose(R: NDArray, t: NDArray, X: NDArray, rays: NDArray, cam_idx: 
         t = dR @ t + delta[3:]
         if np.linalg.norm(delta) < 1e-10:
             break
-    p_cam = np.einsum("nij,nj->ni", Rc, X @ R.T + t) + tc
+    p_cam = np.einsum("nij,nj->ni", Rcs[cam_idx], X @ R.T + t) + tc
     u = p_cam / np.linalg.norm(p_cam, axis=1, keepdims=True)
     err = np.linalg.norm(np.einsum("nkj,nj->nk", B, u), axis=1)
     front = (u * rays).sum(1) > 0
