@@ -25,7 +25,7 @@ def cmd_simulate(a: argparse.Namespace) -> int:
 
     cfg = SimConfig(seed=a.seed, day=a.day, seconds=a.seconds, fps=a.fps, width=a.size[0],
                     height=a.size[1], bystanders=a.bystanders,
-                    calibration_capture=a.calibration_capture, mocap_noise=a.mocap_noise,
+                    calibration_capture=a.calibration_capture, mocap_noise=a.mocap_noise, touch=a.touch,
                     with_imu=not a.no_imu, workers=a.workers)
     report = simulate_episode(cfg, Path(a.out), progress=progress_printer("simulate"))
     print(json.dumps(report, indent=2))
@@ -111,6 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--calibration-capture", action="store_true",
                    help="a hand-eye calibration capture (large rotations about all axes)")
     s.add_argument("--mocap-noise", action="store_true", help="add marker-mocap noise to the reference")
+    s.add_argument("--touch", action="store_true", help="a bystander's hand touches the wearer's (1.5 s)")
     s.add_argument("--no-imu", action="store_true", help="a rig without an IMU (no /imu topic)")
     s.add_argument("--workers", type=int, default=0, help="rendering processes (0: all cores)")
     s.set_defaults(func=cmd_simulate)

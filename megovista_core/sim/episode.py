@@ -32,7 +32,7 @@ from megovista_core.sim.bodies import hand_group_id, people_groups
 from megovista_core.sim.detections import DetectorModel, detect_hand, joint_visibility, write_detection_line
 from megovista_core.sim.imu import synthesize_imu
 from megovista_core.sim.motion import make_head_motion
-from megovista_core.sim.people import HandState, Person, make_bystander, make_wearer
+from megovista_core.sim.people import HandState, Person, make_bystander, make_wearer, touch_hand
 from megovista_core.sim.render import Renderer, RenderOutput
 from megovista_core.sim.rig_model import SimDevice, make_device
 from megovista_core.sim.scene import TABLE_TOP_Z, build_scene
@@ -60,6 +60,8 @@ class SimConfig:
         cameras: the rig's cameras.
         image_format: ``jpeg`` or ``png``. jpeg_quality: 1–100.
         mocap_noise: add marker-mocap noise to the reference (0.1 mm, 0.01°, 0.3 mm joints).
+        touch: bystander 0's right hand touches the wearer's left hand for 1.5 s from 35 %
+            of the episode (needs a bystander).
         workers: rendering processes (0: all cores).
     """
 
@@ -77,6 +79,7 @@ class SimConfig:
     image_format: str = "jpeg"
     jpeg_quality: int = 92
     mocap_noise: bool = False
+    touch: bool = False
     workers: int = 0
 
     def validate(self) -> None:
@@ -131,7 +134,12 @@ class Episode:
         return Rigid3(R[0], p[0]) @ self.device.calibration[name].cam_from_rig.inverse()
 
     def hand_states(self, t: NDArray) -> dict[str, dict[str, HandState]]:
-        return {p.name: p.hands(np.atleast_1d(t)) for p in self.people}
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        states = {p.name: p.hands(t) for p in self.people}
+        if self.cfg.touch and self.bystanders:
+            t0 = 0.35 * self.cfg.seconds
+            touch_hand(states, t, t0, t0 + 1.5)
+        return states
 
     def renderer(self) -> Renderer:
         scene = build_scene(self.cfg.seed, self.origin_xy)

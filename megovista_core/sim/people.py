@@ -305,3 +305,25 @@ def make_bystander(rng: np.random.Generator, k: int, duration: float, table_cent
             for s in ("left", "right")}
     return Person(f"bystander{k}", arms, heading, neck, SKIN_TONES[rng.integers(len(SKIN_TONES))],
                   rng.uniform(0.15, 0.8, 3))
+
+
+def touch_hand(states: dict[str, dict[str, HandState]], t: Array, t0: float, t1: float,
+               who: tuple[str, str] = ("bystander0", "right"), target: str = "left",
+               ramp_s: float = 0.5, gap_m: float = 0.04) -> None:
+    """Move a bystander's hand onto a wearer hand during [t0, t1] (a handover, a touch).
+
+    The bystander's hand (and forearm) is shifted so that its middle-finger MCP comes within
+    ``gap_m`` of the wearer hand's, ramping in and out over ``ramp_s``; ``states`` is edited
+    in place, so rendering and truth see the same touch.
+    """
+    if who[0] not in states or target not in states.get("wearer", {}):
+        return
+    from dataclasses import replace
+
+    a = np.clip(np.minimum(t - t0, t1 - t) / ramp_s, 0.0, 1.0)
+    by, w = states[who[0]][who[1]], states["wearer"][target]
+    u = by.joints[:, 0] - w.joints[:, 0]
+    u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-9)
+    s = a[:, None] * (w.joints[:, 9] + gap_m * u - by.joints[:, 9])
+    states[who[0]][who[1]] = replace(by, joints=by.joints + s[:, None], transl=by.transl + s,
+                                     elbow=by.elbow + s)

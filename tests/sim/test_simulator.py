@@ -215,3 +215,13 @@ def test_two_camera_rig_without_imu(tmp_path: Path) -> None:
     simulate_episode(cfg, tmp_path)
     s = validate_recording(tmp_path / "recording.mcap")
     assert s.cameras == ["mid", "right"] and s.imu_samples == 0
+
+
+def test_touch_brings_a_bystander_hand_to_the_wearer() -> None:
+    ep = Episode(replace(TINY, seconds=6.0, touch=True, bystanders=1))
+    t = np.array([0.5, 0.35 * 6.0 + 0.75])      # before, and in the middle of the touch
+    st = ep.hand_states(t)
+    d = np.linalg.norm(st["bystander0"]["right"].joints[:, 9] - st["wearer"]["left"].joints[:, 9], axis=1)
+    assert d[0] > 0.3 and d[1] < 0.05
+    plain = Episode(replace(TINY, seconds=6.0, bystanders=1)).hand_states(t)
+    assert np.allclose(plain["wearer"]["left"].joints, st["wearer"]["left"].joints)
