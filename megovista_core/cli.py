@@ -86,7 +86,7 @@ def cmd_import(a: argparse.Namespace) -> int:
 def cmd_bench(a: argparse.Namespace) -> int:
     from megovista_core.bench import run_bench
 
-    run_bench(Path(a.out), quick=a.quick, with_baseline=not a.no_baseline)
+    run_bench(Path(a.out), quick=a.quick, with_baseline=not a.no_baseline, with_depth=not a.no_depth)
     return 0
 
 
@@ -167,6 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="a short version (small, short episodes)")
     b.add_argument("--out", default="bench", help="episodes, labels and reports go here (cached)")
     b.add_argument("--no-baseline", action="store_true", help="skip the monocular COLMAP baseline")
+    b.add_argument("--no-depth", action="store_true", help="skip the depth-stage table")
     b.set_defaults(func=cmd_bench)
 
     d = sub.add_parser("demo", help="the main job on the embedded default (no servers)")

@@ -13,30 +13,33 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
+
 from megovista_core.bench.episodes import bench_plan, ensure_episode
+from megovista_core.bench.hands_table import average_rows, format_hand_table, hand_rows_for_episode
 from megovista_core.bench.head_table import baseline_scores, format_head_table, session_rows
 from megovista_core.eval.handeye import handeye_from_folders
 from megovista_core.eval.protocol import evaluate_episode, read_cluster_from_rig
+from megovista_core.geometry.so3 import so3_log
 from megovista_core.head.baseline import monocular_baseline
-from megovista_core.labels.trajectory import read_tum
 from megovista_core.pipeline import STAGE_ORDER, publish_labels, run_local, stages
 from megovista_core.progress import progress_printer
 
 
-def _process(recording: Path, out: Path, names: list[str], detections: Path | None) -> dict:
+def _process(recording: Path, out: Path, names: list[str], detections: Path | None) -> tuple[dict, dict]:
     runs = run_local(recording, out / "work", names, {},
                      {"detections": detections} if detections else {}, progress_factory=progress_printer)
     publish_labels(runs, out)
-    return {n: r.manifest for n, r in runs.items()}
+    return {n: r.manifest for n, r in runs.items()}, {n: r.folder for n, r in runs.items()}
 
 
-def run_bench(out: Path, quick: bool = False, with_baseline: bool = True) -> dict:
+def run_bench(out: Path, quick: bool = False, with_baseline: bool = True, with_depth: bool = True) -> dict:
     """Run the benchmark into ``out`` and return everything measured."""
     t_start = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     plan = bench_plan(quick)
     available = [n for n in STAGE_ORDER if n in stages()]
-    X: dict[int, object] = {}
+    X: dict[int, object] = {}  # the day's cluster_from_rig from its calibration capture
     handeye: dict[int, dict] = {}
     results = []
     for ep in plan:
@@ -49,15 +52,12 @@ def run_bench(out: Path, quick: bool = False, with_baseline: bool = True) -> dic
             X[ep.day] = he.cluster_from_rig
             truth = read_cluster_from_rig(folder / "truth" / "cluster_from_rig.json")
             err = truth.inverse() @ he.cluster_from_rig
-            from megovista_core.geometry.so3 import so3_log
-            import numpy as np
-
             handeye[ep.day] = {"pairs": he.num_pairs, "rotation_residual_deg": he.rotation_residual_deg,
                                "translation_residual_mm": he.translation_residual_mm,
                                "error_vs_truth_deg": float(np.degrees(np.linalg.norm(so3_log(err.R)))),
                                "error_vs_truth_mm": float(1000 * np.linalg.norm(err.t))}
             continue
-        manifests = _process(folder / "recording.mcap", labels, available, folder / "detections.jsonl")
+        manifests, folders = _process(folder / "recording.mcap", labels, available, folder / "detections.jsonl")
         report = evaluate_episode(labels, folder / "reference", labels.parent / f"calib-d{ep.day}" / "cluster_from_rig.json",
                                   folder / "recording.mcap")
         row = {"name": ep.name, "day": ep.day, "eval": report,
@@ -65,15 +65,30 @@ def run_bench(out: Path, quick: bool = False, with_baseline: bool = True) -> dic
                "stage_wall_s": {n: m["wall_time_s"] for n, m in manifests.items()},
                "stage_peak_rss_gib": {n: m["peak_rss_bytes"] / 2**30 for n, m in manifests.items()},
                "head_timings_s": manifests["head"]["summary"].get("timings_s")}
+        if "mano" in folders:
+            row["hands_rows"] = hand_rows_for_episode(
+                folder, labels, labels.parent / f"calib-d{ep.day}" / "cluster_from_rig.json", folders["mano"],
+                folders["detect"], manifests["mano"]["wall_time_s"],
+                manifests["detect"]["wall_time_s"] + manifests["depth"]["wall_time_s"])
         if with_baseline:
-            kf = json.loads((labels / "work" / "head" / manifests["head"]["input_hash"] / "head.json").read_text())["keyframe_indices"]
+            kf = json.loads((folders["head"] / "head.json").read_text())["keyframe_indices"]
             est, summ = monocular_baseline(folder / "recording.mcap", kf, out / "baseline" / ep.name)
             row["baseline"] = baseline_scores(est, folder / "reference", X[ep.day])
             row["baseline_wall_s"] = summ["wall_time_s"]
             row["baseline_registered"] = summ.get("registered", 0)
         results.append(row)
     tables = {"head": session_rows(results)}
-    text = [format_head_table(tables["head"]), "", "hand-eye per day: " + json.dumps(handeye)]
+    text = [format_head_table(tables["head"]), ""]
+    hand_eps = [r["hands_rows"] for r in results if "hands_rows" in r]
+    if hand_eps:
+        tables["hands"] = average_rows(hand_eps)
+        text += [format_hand_table(tables["hands"]), ""]
+    if with_depth:
+        from megovista_core.depth.bench import depth_bench, format_depth_table
+
+        tables["depth"] = depth_bench(quick=quick)
+        text += [format_depth_table(tables["depth"]), ""]
+    text.append("hand-eye per day: " + json.dumps(handeye))
     for r in results:
         text.append(f"{r['name']}: stage wall s {r['stage_wall_s']}, peak GiB "
                     f"{ {k: round(v, 2) for k, v in r['stage_peak_rss_gib'].items()} }, head steps s {r['head_timings_s']}")
