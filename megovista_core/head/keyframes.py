@@ -32,9 +32,9 @@ class KeyframeParams:
         corners: corners tracked per check. window: LK window (pixels).
     """
 
-    rotation_deg: float = 9.0
+    rotation_deg: float = 12.0
     accel_energy: float = 0.15
-    max_interval_s: float = 0.5
+    max_interval_s: float = 0.6
     min_flow_px: float = 1.5
     nominate_flow_px: float = 25.0
     min_tracked: float = 0.55
