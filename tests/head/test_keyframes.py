@@ -19,7 +19,7 @@ def _textured(shift: float, size: int = 160) -> np.ndarray:
 
 
 def test_fast_turn_nominates_and_static_is_rejected() -> None:
-    fps, n = 60.0, 120
+    fps, n = 60.0, 180
     ts = (np.arange(n) / fps * 1e9).astype(np.int64)
     imu_t = (np.arange(0, n / fps, 1 / 500) * 1e9).astype(np.int64)
     gyro = np.zeros((len(imu_t), 3))
@@ -35,7 +35,7 @@ def test_fast_turn_nominates_and_static_is_rejected() -> None:
     sel = select_keyframes(lambda i: frames[i], ts, (imu_t, gyro, accel), mask, KeyframeParams())
     kf = np.array(sel.indices)
     during = kf[(kf >= 30) & (kf < 62)]
-    assert len(during) >= 4                     # 60° in 0.5 s at 9° per keyframe
+    assert len(during) >= 4                     # 60° in 0.5 s at 12° per keyframe
     assert sel.rejected_static >= 1             # the still stretches nominate by time only
     assert kf[0] == 0 and kf[-1] == n - 1
 
