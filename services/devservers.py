@@ -100,11 +100,17 @@ def start_seaweedfs(data_dir: Path | None = None, timeout_s: float = 60.0) -> Se
 
     master, volume, filer, s3 = pick(), pick(), pick(), pick()
     log = open(data_dir / "weed.log", "ab")
+    # Each S3 bucket is a SeaweedFS collection, and the master grows 7 volumes for a new
+    # collection by default: with a handful of live buckets a small server runs out of volume
+    # slots and every write fails with InternalError. Grow one volume at a time (master.toml is
+    # read from the working directory) and allow plenty of (sparse) volumes.
+    (data_dir / "master.toml").write_text(
+        "[master.volume_growth]\ncopy_1 = 1\ncopy_2 = 2\ncopy_3 = 3\ncopy_other = 1\n")
     proc = subprocess.Popen(
         [weed_binary(), "server", f"-dir={data_dir}", "-ip=127.0.0.1", "-ip.bind=127.0.0.1",
          f"-master.port={master}", f"-volume.port={volume}", f"-filer.port={filer}", "-s3",
-         f"-s3.port={s3}", "-volume.max=8", "-master.volumeSizeLimitMB=256"],
-        stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+         f"-s3.port={s3}", "-volume.max=128", "-master.volumeSizeLimitMB=64"],
+        cwd=data_dir, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     endpoint = f"http://127.0.0.1:{s3}"
     server = SeaweedServer(endpoint, proc, data_dir, own)
     deadline = time.monotonic() + timeout_s
@@ -115,6 +121,7 @@ def start_seaweedfs(data_dir: Path | None = None, timeout_s: float = 60.0) -> Se
             raise RuntimeError(f"weed server exited ({proc.returncode}); see {data_dir / 'weed.log'}")
         try:
             s3_ready(endpoint, probe)
+            delete_bucket(endpoint, probe)
             return server
         except Exception as e:  # not up yet
             last = e
