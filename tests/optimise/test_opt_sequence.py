@@ -130,6 +130,9 @@ def test_short_gaps_are_filled_and_residuals_recorded(small_result) -> None:
     assert rec.chunks and rec.shape_pass is not None
     assert all(c.solve.final_cost < c.solve.initial_cost for c in rec.chunks)
     assert all(c.solve.iterations <= SolverConfig().max_iterations for c in rec.chunks)
+    # Every solve stopped on a tolerance, not on its bound (the shape pass too).
+    assert rec.converged and rec.shape_pass.converged
+    assert all(c.solve.reason.startswith("tolerance") for c in rec.chunks)
     d = rec.to_dict()
     assert d["chunks"][0]["term_costs"]["reproj"] > 0
 

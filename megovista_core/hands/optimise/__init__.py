@@ -3,7 +3,8 @@
 Both wearer hands are optimised jointly over the whole episode in the metric world frame:
 observation selection (:mod:`.selection`), the objective's terms (:mod:`.terms`,
 :mod:`.objective`), a chunked, warm-started, bounded solver (:mod:`.solver`,
-:mod:`.sequence`), one typed configuration (:mod:`.config`).
+:mod:`.sequence`) preconditioned by the Gauss–Newton structure (:mod:`.gn_preconditioner`),
+a shape pass (:mod:`.shape_pass`), one typed configuration (:mod:`.config`).
 """
 
 from megovista_core.hands.optimise.config import (

@@ -1,7 +1,9 @@
 """Benchmark of the sequence optimiser: solvers compared on a synthetic two-hand episode.
 
 ``python -m megovista_core.hands.optimise.bench [--seconds 40] [--fps 60] [--methods lbfgs gn]``
-prints, per solver, wall time, iterations, peak resident memory, the hand metrics
+prints, per solver (:data:`VARIANTS`: ``lbfgs`` — L-BFGS with the Gauss–Newton
+preconditioner —, ``lbfgs-kinds`` — with the per-kind one —, ``lbfgs-raw`` — merely scaled —,
+``gn`` — Levenberg–Marquardt), wall time, iterations, peak resident memory, the hand metrics
 (PA-MPJPE, CT, EPE, jitter over the predicted frames; DESIGN 5 definitions, without the
 coverage placeholders) against the simulator's truth, next to the initialisation's, and the
 frames the spike and frozen-finger QC gates flag on the result (false alarms: the synthetic
@@ -33,6 +35,19 @@ from megovista_core.qc.gates import frozen_fingers_gate, solver_spikes_gate
 from megovista_core.sim.episode import SimConfig
 
 SIDES = ("left", "right")
+VARIANTS: dict[str, dict[str, object]] = {
+    "lbfgs": {"method": "lbfgs", "precondition": True, "preconditioner": "gauss_newton"},
+    "lbfgs-kinds": {"method": "lbfgs", "precondition": True, "preconditioner": "kinds"},
+    "lbfgs-raw": {"method": "lbfgs", "precondition": False},
+    "gn": {"method": "gn"},
+}
+
+
+def solver_variant(base: SolverConfig, name: str) -> SolverConfig:
+    """``base`` with the settings of the named variant (:data:`VARIANTS`)."""
+    if name not in VARIANTS:
+        raise ValueError(f"unknown solver variant {name!r}; one of {sorted(VARIANTS)}")
+    return dataclasses.replace(base, **VARIANTS[name])
 
 
 def hand_metrics(problem: SyntheticProblem, joints_world: dict[str, np.ndarray],
@@ -64,7 +79,7 @@ def benchmark(seconds: float = 40.0, fps: float = 60.0, methods: tuple[str, ...]
 
     Args:
         seconds, fps: the episode. methods: solvers to compare. seed: episode seed.
-        threads: torch threads. solver: base solver settings (``method`` is overridden).
+        threads: torch threads. solver: base solver settings (each variant overrides its own).
 
     Returns:
         One row per method (and one for the initialisation): timings, iterations, memory, metrics.
@@ -79,7 +94,7 @@ def benchmark(seconds: float = 40.0, fps: float = 60.0, methods: tuple[str, ...]
     rows.append({"method": "init (per-frame)", **hand_metrics(problem, init_j, init_p)})
     base = solver or SolverConfig()
     for method in methods:
-        cfg = OptimiseConfig(solver=dataclasses.replace(base, method=method))
+        cfg = OptimiseConfig(solver=solver_variant(base, method))
         t0 = time.perf_counter()
         with PeakMemory() as mem:
             res = optimise_sequence(problem.observations, problem.init, problem.world_from_rig,
@@ -121,7 +136,7 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=40.0)
     ap.add_argument("--fps", type=float, default=60.0)
-    ap.add_argument("--methods", nargs="+", default=["lbfgs", "gn"])
+    ap.add_argument("--methods", nargs="+", default=["lbfgs", "gn"], choices=sorted(VARIANTS))
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--max-iterations", type=int, default=None)

@@ -177,29 +177,41 @@ class SolverConfig:
             ``anchor_frames`` of them fixed at the earlier chunk's solution and takes over at the
             middle of the overlap.
         anchor_frames: see ``overlap_frames`` (≥ 2 so second differences cross the seam).
-        max_iterations: bound on solver iterations per chunk (L-BFGS iterations or LM steps).
+        max_iterations: bound on solver iterations per chunk (L-BFGS iterations or LM steps);
+            a preconditioned chunk stops on a tolerance after 20–50 (real pipeline inputs).
         max_evaluations: bound on objective evaluations per chunk (L-BFGS).
-        tolerance_change: stop when the relative cost change of an iteration (or, for L-BFGS,
-            the largest scaled step) is below this.
-        tolerance_grad: stop when the largest gradient component is below this.
+        tolerance_change: stop when an iteration changes the cost by less than this fraction
+            of its value at the chunk's start (L-BFGS: or its largest step, in preconditioned
+            units, is below it; LM: the relative decrease of an accepted step).
+        tolerance_grad: stop when the largest gradient component is below this (L-BFGS: of
+            the normalised cost in preconditioned variables, where ``½ g²`` is what a single
+            direction could still gain).
         history_size: L-BFGS memory.
         precondition: L-BFGS in preconditioned variables (otherwise merely scaled).
         preconditioner: ``"gauss_newton"`` (the exact per-slot Gauss–Newton blocks and the
             temporal stencils, :mod:`~megovista_core.hands.optimise.gn_preconditioner`) or
             ``"kinds"`` (per variable kind, data curvature from typical lever arms,
             :mod:`~megovista_core.hands.optimise.preconditioner`).
-        relinearise_iterations: with ``gauss_newton``, L-BFGS iterations before the
-            preconditioner is rebuilt at the current solution (0: never).
+        jacobian_dtype: dtype of the Gauss–Newton preconditioner's Jacobian (``float32``:
+            twice as fast, and a preconditioner needs no more digits; the solve itself is in
+            ``dtype``).
         lm_lambda: initial Levenberg–Marquardt damping (relative to the diagonal).
         warm_smooth_s: Gaussian σ (seconds) of the temporal smoothing of the warm start along
             each track (0: the raw per-frame initialisation).
         shape_pass: estimate ``betas`` first on a subsample of frames (then hold them fixed).
         shape_pass_frames: most frames of that pass.
-        shape_pass_iterations: L-BFGS iterations of that pass.
-        shape_pass_window: that pass takes its frames as runs of this many consecutive ones,
-            spread over the episode, with the temporal terms inside each run (a finger pose
-            cannot then absorb a wrong shape frame by frame); 1: isolated frames, no temporal
-            terms.
+        shape_pass_iterations: bound on the L-BFGS iterations of that pass.
+        shape_pass_round: that pass runs in rounds of at most this many iterations, each
+            re-linearised (its preconditioner rebuilt) where the previous one stopped: the
+            shape moves far from the start and the per-frame problems are stiff (no motion
+            priors, barrier walls).
+        shape_tolerance_m: the pass has converged when a round moves no joint of either
+            hand's rest pose by more than this (metres), or on the solver's tolerances.
+        shape_pass_window: 1 (default): that pass takes isolated frames and only the per-frame
+            terms, so the shape is not biased by the motion priors (an exact observation gives
+            the exact shape). Larger: runs of this many consecutive frames with the temporal
+            terms inside each run; that converges in fewer iterations but lets the smoothness
+            priors pull on the shape.
         dtype: ``"float64"`` or ``"float32"``.
         threads: torch (intra-op) and BLAS threads while solving (0: leave them as they are).
             The solve is thousands of small tensor operations per evaluation: on a shared
@@ -210,20 +222,22 @@ class SolverConfig:
     chunk_frames: int = 600
     overlap_frames: int = 40
     anchor_frames: int = 3
-    max_iterations: int = 400
-    max_evaluations: int = 600
-    tolerance_change: float = 1e-9
+    max_iterations: int = 200
+    max_evaluations: int = 300
+    tolerance_change: float = 1e-8
     tolerance_grad: float = 1e-7
     history_size: int = 20
     precondition: bool = True
     preconditioner: str = "gauss_newton"
-    relinearise_iterations: int = 25
+    jacobian_dtype: str = "float32"
     lm_lambda: float = 1e-3
     warm_smooth_s: float = 0.05
     shape_pass: bool = True
     shape_pass_frames: int = 240
-    shape_pass_iterations: int = 100
-    shape_pass_window: int = 30
+    shape_pass_iterations: int = 200
+    shape_pass_round: int = 25
+    shape_tolerance_m: float = 1e-4
+    shape_pass_window: int = 1
     dtype: str = "float64"
     threads: int = 1
 
@@ -271,6 +285,9 @@ class OptimiseConfig:
         if s.preconditioner not in ("gauss_newton", "kinds"):
             raise InputError(f"unknown preconditioner {s.preconditioner!r}",
                              field="solver.preconditioner", rule="gauss_newton or kinds")
+        if s.jacobian_dtype not in ("float64", "float32"):
+            raise InputError("jacobian_dtype must be float64 or float32",
+                             field="solver.jacobian_dtype", rule="float64 or float32")
         if s.dtype not in ("float64", "float32"):
             raise InputError("dtype must be float64 or float32", field="solver.dtype",
                              rule="float64 or float32")

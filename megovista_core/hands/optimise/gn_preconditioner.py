@@ -91,6 +91,34 @@ def _huber_weight(norm: np.ndarray, delta: float) -> np.ndarray:
     return np.minimum(1.0, delta / np.maximum(norm, 1e-300))
 
 
+def _temporal_weights(objective: SequenceObjective, x: Tensor
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Curvatures of the temporal terms (``JᵀJ`` per unit stencil), at ``x`` (float64).
+
+    Returns:
+        (pair (P, 51) per variable — finger velocity, and the wrist's velocity with its Huber
+        weight; pair_orient (P,) the root's angular velocity with its Huber weight;
+        triplet (51,) the wrist's acceleration; triplet_orient, the root's angular
+        acceleration). The angular-velocity barrier is 0 inside its bounds and left out.
+    """
+    p, w, sc = objective.p, objective.cfg.weights, objective.cfg.scales
+    dt = p.dt
+    P = p.pairs.shape[0]
+    pair = np.zeros((P, NUM_VARS))
+    pair_orient = np.zeros(P)
+    if P:
+        a, b = p.pairs[:, 0].cpu(), p.pairs[:, 1].cpu()
+        v = (safe_norm(x[b, TRANSL] - x[a, TRANSL]) / (dt * sc.wrootvel_m_s)).numpy()
+        om = (safe_norm(relative_rotvec(x[a, ORIENT], x[b, ORIENT])) / (dt * sc.wrootang_rad_s)).numpy()
+        pair_orient = w.wrootang / (dt * sc.wrootang_rad_s) ** 2 * _huber_weight(om, sc.wrootang_huber)
+        pair[:, POSE] = w.fingervel / (dt * sc.fingervel_rad_s) ** 2
+        pair[:, TRANSL] = (w.wrootvel / (dt * sc.wrootvel_m_s) ** 2
+                           * _huber_weight(v, sc.wrootvel_huber))[:, None]
+    triplet = np.zeros(NUM_VARS)
+    triplet[TRANSL] = w.smooth / (dt * dt * sc.smooth_acc_m_s2) ** 2
+    return pair, pair_orient, triplet, w.smooth / (dt * dt * sc.smooth_angacc_rad_s2) ** 2
+
+
 class GaussNewtonPreconditioner:
     """``L⁻ᵀ`` of a block-banded (optionally arrow-bordered) Gauss–Newton approximation.
 
@@ -102,13 +130,14 @@ class GaussNewtonPreconditioner:
         with_betas: ``betas`` are variables too (20 more, after the slots').
         damping: relative diagonal damping (keeps ``P`` positive definite where a direction
             is unobserved).
+        jacobian_dtype: dtype of the forward-mode Jacobian (float32 halves its cost; a
+            preconditioner needs no more than its 7 digits); the products are float64.
     """
 
     def __init__(self, objective: SequenceObjective, x: Tensor, betas: Tensor,
-                 cost_scale: float = 1.0, with_betas: bool = False, damping: float = 1e-6) -> None:
+                 cost_scale: float = 1.0, with_betas: bool = False, damping: float = 1e-6,
+                 jacobian_dtype: torch.dtype | None = None) -> None:
         p = objective.p
-        cfg = objective.cfg
-        w, sc = cfg.weights, cfg.scales
         V = NUM_VARS
         free = p.free.cpu().numpy().astype(bool)
         n = int(free.sum())
@@ -117,33 +146,20 @@ class GaussNewtonPreconditioner:
         self.num_betas = int(betas.numel()) if with_betas else 0
         pos = np.full(len(free), -1)
         pos[free] = np.arange(n)
-        Jx, Jb = slot_jacobians(objective, x, betas, with_betas)
+        jd = jacobian_dtype or x.dtype
+        Jx, Jb = slot_jacobians(objective.to_dtype(jd), x.to(jd), betas.to(jd), with_betas)
+        Jx = Jx.to(torch.float64)
+        Jb = Jb.to(torch.float64) if Jb is not None else None
         Jf = Jx[torch.as_tensor(free)]
         H = torch.einsum("nmi,nmj->nij", Jf, Jf).cpu().numpy().astype(np.float64)  # (n, V, V)
 
-        # Temporal stencils, per variable (slot-major positions, -1 = fixed slot).
-        dt = p.dt
+        # Temporal stencils over the free positions (slot-major, -1 = a fixed slot).
         pairs = pos[p.pairs.cpu().numpy()] if p.pairs.shape[0] else np.zeros((0, 2), int)
         trips = pos[p.triplets.cpu().numpy()] if p.triplets.shape[0] else np.zeros((0, 3), int)
         xd = x.detach().cpu().to(torch.float64)
-        pair_w = np.zeros((len(pairs), V))
-        pair_orient = np.zeros(len(pairs))
-        if len(pairs):
-            a, b = p.pairs[:, 0].cpu(), p.pairs[:, 1].cpu()
-            v = (safe_norm(xd[b, TRANSL] - xd[a, TRANSL]) / (dt * sc.wrootvel_m_s)).numpy()
-            om = (safe_norm(relative_rotvec(xd[a, ORIENT], xd[b, ORIENT]))
-                  / (dt * sc.wrootang_rad_s)).numpy()
-            pair_orient = (w.wrootang / (dt * sc.wrootang_rad_s) ** 2
-                           * _huber_weight(om, sc.wrootang_huber))
-            pair_w[:, POSE] = w.fingervel / (dt * sc.fingervel_rad_s) ** 2
-            pair_w[:, TRANSL] = (w.wrootvel / (dt * sc.wrootvel_m_s) ** 2
-                                 * _huber_weight(v, sc.wrootvel_huber))[:, None]
-        trip_w = np.zeros(V)
-        trip_w[TRANSL] = w.smooth / (dt * dt * sc.smooth_acc_m_s2) ** 2
-        trip_orient = w.smooth / (dt * dt * sc.smooth_angacc_rad_s2) ** 2
+        pair_w, pair_orient, trip_w, trip_orient = _temporal_weights(objective, xd)
         band = 2 if len(trips) else (1 if len(pairs) else 0)
-        rows = max(V, V * band + 3)
-        ab = np.zeros((rows, n * V))
+        ab = np.zeros((max(V, V * band + 3), n * V))  # lower banded: ab[i - j, j] = P[i, j]
         # The slots' own blocks: element (a, b), a >= b, of block i at ab[a - b, V i + b].
         ia, ib = np.tril_indices(V)
         if n:
@@ -152,9 +168,7 @@ class GaussNewtonPreconditioner:
         _add_stencils(ab, pairs, np.array([-1.0, 1.0]), pair_w)
         _add_stencils(ab, trips, np.array([1.0, -2.0, 1.0]), np.broadcast_to(trip_w, (len(trips), V)))
         # Root orientation: the stencils act on body-frame steps, ξ = J_r(ω) dω.
-        Jr = np.zeros((n, 3, 3))
-        if n:
-            Jr = right_jacobian(xd[torch.as_tensor(free), ORIENT].numpy())
+        Jr = right_jacobian(xd[torch.as_tensor(free), ORIENT].numpy()) if n else np.zeros((0, 3, 3))
         _add_rotation_stencils(ab, pairs, np.array([-1.0, 1.0]), pair_orient, Jr)
         _add_rotation_stencils(ab, trips, np.array([1.0, -2.0, 1.0]),
                                np.full(len(trips), trip_orient), Jr)

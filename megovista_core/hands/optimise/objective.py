@@ -12,7 +12,7 @@ assemble the block-banded normal equations; L-BFGS minimises the sum of squares.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
@@ -137,6 +137,22 @@ class SequenceObjective:
         self.lat_lo = deg(L.bend_mcp_lateral_deg[0], L.bend_lateral_deg[0])
         self.lat_hi = deg(L.bend_mcp_lateral_deg[1], L.bend_lateral_deg[1])
         self.slots = torch.arange(problem.num_slots)[:, None]
+
+    def to_dtype(self, dtype: torch.dtype) -> SequenceObjective:
+        """This objective with its data and layers in ``dtype`` (made once, then cached), e.g.
+        a float32 twin for Jacobians that only precondition."""
+        if dtype == self.dtype:
+            return self
+        twins = self.__dict__.setdefault("_twins", {})
+        if dtype not in twins:
+            data = {}
+            for f in fields(ChunkProblem):
+                v = getattr(self.p, f.name)
+                data[f.name] = v.to(dtype) if isinstance(v, Tensor) and v.is_floating_point() else v
+            twins[dtype] = SequenceObjective(ChunkProblem(**data),
+                                             [copy.deepcopy(layer).to(dtype) for layer in self.layers],
+                                             self.cfg)
+        return twins[dtype]
 
     # ------------------------------------------------------------------ forward model
     def joints(self, x: Tensor, betas: Tensor) -> Tensor:

@@ -7,12 +7,21 @@ world frame of the head stage (paper, Hand Reconstruction C).
    a head pose ends a track; tracks shorter than ``min_track_frames`` are dropped.
 3. Warm start: the per-frame initialisation carried from the MID frame into the world by the
    head trajectory, interpolated over its missing frames.
-4. Optionally a shape pass on a subsample of frames estimates ``betas``, then holds them.
+4. Optionally a shape pass on a subsample of frames estimates ``betas``, then holds them
+   (:mod:`~megovista_core.hands.optimise.shape_pass`).
 5. Solve in chunks of ``chunk_frames`` with ``overlap_frames`` of overlap: a chunk starts from
    the previous chunk's solution on the overlap, holds its first ``anchor_frames`` fixed (so
    the smoothness terms see across the seam) and takes over in the middle of the overlap.
-   Memory is bounded by the chunk, not the episode.
+   Memory is bounded by the chunk, not the episode. Each chunk is one L-BFGS solve in the
+   variables of its Gauss–Newton preconditioner
+   (:mod:`~megovista_core.hands.optimise.gn_preconditioner`), which stops on a tolerance in
+   tens of iterations.
 6. Express the result in the world and MID frames; record per-frame residuals.
+
+Everything runs with ``SolverConfig.threads`` torch and BLAS threads (one by default): an
+evaluation is thousands of small tensor operations, and on a shared two-core machine a second
+thread only adds synchronisation (measured: 0.7 s against 0.075 s per L-BFGS iteration on a
+480-slot chunk).
 """
 
 from __future__ import annotations
@@ -45,7 +54,8 @@ from megovista_core.hands.optimise.result import (
     SequenceResult,
 )
 from megovista_core.hands.optimise.selection import HandSelection, select_observations
-from megovista_core.hands.optimise.solver import solve, solve_lbfgs
+from megovista_core.hands.optimise.shape_pass import rest_joints, shape_frames, shape_pass
+from megovista_core.hands.optimise.solver import solve
 from megovista_core.labels.trajectory import PoseTrajectory
 from megovista_core.progress import Progress, silent
 
@@ -105,7 +115,7 @@ def _tracks(observed: np.ndarray, has_head: np.ndarray, max_gap: int, min_len: i
 
 def _rest_wrist(layer: HandLayer, betas: np.ndarray) -> np.ndarray:
     """(3,) the layer's wrist for zero pose and translation (MANO's ``J0(β)``)."""
-    return layer.joints_numpy(np.zeros(3), np.zeros(45), betas, np.zeros(3))[0, 0]
+    return rest_joints(layer, betas)[0]
 
 
 def _warm_start(init: HandInit, layer: HandLayer, R: np.ndarray, t: np.ndarray, track: np.ndarray,
@@ -185,20 +195,6 @@ def _smooth_track(x: np.ndarray, w: np.ndarray, sigma: float) -> np.ndarray:
     return out
 
 
-def _shape_frames(hand: _Hand, count: int, window: int) -> np.ndarray:
-    """The shape pass' frames of one hand: ``count`` of its observed track frames, spread over
-    the episode, as runs of ``window`` consecutive ones (single frames for ``window`` <= 1)."""
-    f = np.nonzero((hand.track >= 0) & hand.sel.observed & np.isfinite(hand.warm).all(1))[0]
-    count = max(1, count)
-    if len(f) <= count:
-        return f
-    if window <= 1:
-        return f[np.linspace(0, len(f) - 1, count).astype(int)]
-    n = max(1, count // window)
-    starts = np.linspace(0, len(f) - window, n).astype(int)
-    return np.unique(np.concatenate([f[a:a + window] for a in starts]))
-
-
 def _chunks(T: int, size: int, overlap: int) -> list[tuple[int, int]]:
     """[start, stop) windows covering T frames, consecutive ones sharing ``overlap`` frames."""
     if T <= size:
@@ -266,7 +262,8 @@ def _problem(hands: list[_Hand], frames_by_side: list[np.ndarray], x0: list[np.n
 def build_problem(observations: SequenceObservations, init: dict[str, HandInit],
                   world_from_rig: PoseTrajectory, calibration: RigCalibration,
                   layers: dict[str, HandLayer], config: OptimiseConfig | None = None,
-                  frames: tuple[int, int] | None = None) -> tuple[SequenceObjective, ChunkProblem]:
+                  frames: tuple[int, int] | None = None,
+                  temporal: bool = True) -> tuple[SequenceObjective, ChunkProblem]:
     """The objective of one stretch of frames, as :func:`optimise_sequence` would solve it
     (selection, tracks, warm start; ``betas`` from the initialisation; every slot free).
 
@@ -276,6 +273,7 @@ def build_problem(observations: SequenceObservations, init: dict[str, HandInit],
         observations, init, world_from_rig, calibration, layers, config: as
             :func:`optimise_sequence`.
         frames: [start, stop) frame range (default: all frames).
+        temporal: with the temporal terms (False: the per-frame terms only, as the shape pass).
 
     Returns:
         (objective, problem).
@@ -299,7 +297,7 @@ def build_problem(observations: SequenceObservations, init: dict[str, HandInit],
     fr = [np.arange(a, b)[h.track[a:b] >= 0] for h in hands]
     prob = _problem(hands, fr, [h.warm[f] for h, f in zip(hands, fr)],
                     [np.ones(len(f), bool) for f in fr], observations, init, R, t, betas, betas,
-                    calibration, dt, dtype)
+                    calibration, dt, dtype, temporal=temporal)
     return SequenceObjective(prob, prepare_layers(layers, dtype), config), prob
 
 
@@ -381,12 +379,12 @@ def _optimise(obs: SequenceObservations, init: dict[str, HandInit], world_from_r
     warm_all()
     # Shape pass: betas from a subsample of frames, then held fixed.
     if sc.shape_pass and any((h.track >= 0).any() for h in hands):
-        frames = [_shape_frames(h, sc.shape_pass_frames // 2, sc.shape_pass_window) for h in hands]
+        frames = [shape_frames((h.track >= 0) & h.sel.observed & np.isfinite(h.warm).all(1),
+                               sc.shape_pass_frames // 2, sc.shape_pass_window) for h in hands]
         prob = _problem(hands, frames, [h.warm[f] for h, f in zip(hands, frames)],
                         [np.ones(len(f), bool) for f in frames], obs, init, R, t, betas, betas_init,
                         calibration, dt, dtype, temporal=sc.shape_pass_window > 1)
-        _, b, rec = solve_lbfgs(SequenceObjective(prob, solve_layers, config), sc, optimise_betas=True,
-                               max_iterations=sc.shape_pass_iterations)
+        rec, _, b = shape_pass(SequenceObjective(prob, solve_layers, config), sc, np_layers)
         record.shape_pass = rec
         betas = b.detach().cpu().numpy().astype(np.float64)
         warm_all()  # the initialisation's wrists stay where they were under the new shape

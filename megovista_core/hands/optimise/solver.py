@@ -5,9 +5,11 @@ Both start from the problem's ``x0`` (the warm start), move only the free slots,
 ``max_iterations`` and return a :class:`SolveRecord` with the final cost of every term.
 
 * **L-BFGS** (``torch.optim.LBFGS``, strong-Wolfe line search) on the sum of squares, in
-  variables preconditioned by a banded approximation of the Gauss–Newton Hessian
-  (:mod:`~megovista_core.hands.optimise.preconditioner`; or merely scaled to comparable units),
-  optionally with ``betas`` free.
+  variables preconditioned by the Gauss–Newton Hessian at the start — exact per-slot blocks,
+  temporal stencils, the ``betas`` border when they are free
+  (:mod:`~megovista_core.hands.optimise.gn_preconditioner`) — or by the per-kind banded
+  approximation (:mod:`~megovista_core.hands.optimise.preconditioner`), or merely scaled to
+  comparable units.
 * **Gauss–Newton / LM**: every residual row depends on at most three consecutive slots of one
   hand, so the Jacobian is computed by forward-mode differentiation with three *colours*
   (frame mod 3) × 51 variables — 153 Jacobian-vector products, independent of the number of
@@ -86,23 +88,22 @@ def solve(objective: SequenceObjective, config: SolverConfig,
 
 
 def solve_lbfgs(objective: SequenceObjective, config: SolverConfig, optimise_betas: bool = False,
-                max_iterations: int | None = None) -> tuple[Tensor, Tensor, SolveRecord]:
+                max_iterations: int | None = None,
+                start: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor, SolveRecord]:
     """L-BFGS with a strong-Wolfe line search (see the module docstring).
 
     The cost is divided by its value at the start, so ``tolerance_change`` is relative to it;
-    with a preconditioner the variables are in units of the (approximate) posterior spread, so
-    ``tolerance_grad`` bounds the decrease any single direction still offers
-    (``½ g²`` of the normalised cost). With the Gauss–Newton preconditioner, a solve that
-    runs in rounds of at most ``relinearise_iterations`` L-BFGS iterations; a round that
-    ends on that bound is re-linearised where it stopped and continued (a Gauss–Newton outer
-    loop around preconditioned L-BFGS, for solves that move far, such as the shape pass),
-    all within ``max_iterations``.
+    in the preconditioned variables a unit step is about one posterior standard deviation, so
+    ``tolerance_grad`` bounds the (normalised) decrease any single direction still offers,
+    ``½ g²``. The Gauss–Newton preconditioner is linearised at the start.
 
     Args:
         objective: the chunk's objective.
         config: solver settings.
         optimise_betas: also move ``betas``.
         max_iterations: overrides ``config.max_iterations``.
+        start: (x (N, 51), betas (2, 10)) to start from instead of the problem's ``x0`` and
+            ``betas`` (fixed slots keep their ``x0``).
     """
     t0 = time.perf_counter()
     p = objective.p
@@ -111,67 +112,59 @@ def solve_lbfgs(objective: SequenceObjective, config: SolverConfig, optimise_bet
     max_iter = config.max_iterations if max_iterations is None else max_iterations
     max_eval = max(config.max_evaluations, max_iter + 1)
     x_lin, b_lin = p.x0.detach().clone(), p.betas.detach().clone()
+    if start is not None:
+        x_lin[free_idx] = start[0].detach()[free_idx].to(x_lin.dtype)
+        b_lin = start[1].detach().clone().to(b_lin.dtype)
     with torch.no_grad():
         c0 = float(objective.cost(x_lin, b_lin))
+    if not (n_free or optimise_betas):
+        return x_lin, b_lin, SolveRecord("lbfgs", 0, 0, c0, c0, objective.term_costs(x_lin, b_lin),
+                                         True, "nothing_free", time.perf_counter() - t0,
+                                         p.num_slots, 0)
     norm = 1.0 / max(c0, 1e-300)
-    gauss_newton = config.precondition and config.preconditioner == "gauss_newton"
-    per_round = config.relinearise_iterations if gauss_newton and config.relinearise_iterations > 0 else max_iter
-    n_iter = n_eval = 0
-    stop = "max_iterations"
-    while n_iter < max_iter and n_eval < max_eval - 1:
-        assemble, params = _parameterisation(objective, config, x_lin, b_lin, free_idx, norm,
-                                             optimise_betas, gauss_newton)
-        cap = min(per_round, max_iter - n_iter)
-        ev_left = max_eval - n_eval
-        opt = torch.optim.LBFGS(params, lr=1.0, max_iter=cap, max_eval=ev_left,
-                                history_size=config.history_size,
-                                tolerance_grad=config.tolerance_grad,
-                                tolerance_change=config.tolerance_change,
-                                line_search_fn="strong_wolfe")
+    assemble, params = _parameterisation(objective, config, x_lin, b_lin, free_idx, norm,
+                                         optimise_betas)
+    opt = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter, max_eval=max_eval,
+                            history_size=config.history_size,
+                            tolerance_grad=config.tolerance_grad,
+                            tolerance_change=config.tolerance_change,
+                            line_search_fn="strong_wolfe")
 
-        def closure() -> Tensor:
-            opt.zero_grad()
-            c = objective.cost(*assemble()) * norm
-            c.backward()
-            return c
+    def closure() -> Tensor:
+        opt.zero_grad()
+        c = objective.cost(*assemble()) * norm
+        c.backward()
+        return c
 
-        if not (n_free or optimise_betas):
-            stop = "nothing_free"
-            break
-        opt.step(closure)
-        state = opt.state[opt.param_groups[0]["params"][0]]
-        k_iter, k_eval = int(state.get("n_iter", 0)), int(state.get("func_evals", 0))
-        n_iter, n_eval = n_iter + k_iter, n_eval + k_eval
-        with torch.no_grad():
-            x_lin, b_lin = (v.detach() for v in assemble())
-        if k_eval >= ev_left:
-            stop = "max_evaluations"
-            break
-        if k_iter >= cap:
-            stop = "max_iterations"
-            continue  # the round's bound: re-linearise here and go on (within max_iter)
-        g = state.get("prev_flat_grad")
-        stop = ("tolerance_grad" if g is None or float(g.abs().max()) <= config.tolerance_grad
-                else "tolerance_change")
-        break
-    x, betas = x_lin, b_lin
+    opt.step(closure)
+    state = opt.state[opt.param_groups[0]["params"][0]]
+    n_iter, n_eval = int(state.get("n_iter", 0)), int(state.get("func_evals", 0))
     with torch.no_grad():
-        c1 = float(objective.cost(x, betas)) if n_iter else c0
-    converged = stop.startswith("tolerance") or stop == "nothing_free"
-    rec = SolveRecord("lbfgs", n_iter, n_eval, c0, c1, objective.term_costs(x, betas), converged,
-                      stop, time.perf_counter() - t0, p.num_slots, n_free)
+        x, betas = (v.detach() for v in assemble())
+        c1 = float(objective.cost(x, betas))
+    if n_iter >= max_iter:
+        reason = "max_iterations"
+    elif n_eval >= max_eval:
+        reason = "max_evaluations"
+    else:
+        g = state.get("prev_flat_grad")
+        reason = ("tolerance_grad" if g is None or float(g.abs().max()) <= config.tolerance_grad
+                  else "tolerance_change")
+    rec = SolveRecord("lbfgs", n_iter, n_eval, c0, c1, objective.term_costs(x, betas),
+                      reason.startswith("tolerance"), reason, time.perf_counter() - t0,
+                      p.num_slots, n_free)
     return x, betas, rec
 
 
 def _parameterisation(objective: SequenceObjective, config: SolverConfig, x_lin: Tensor,
-                      b_lin: Tensor, free_idx: Tensor, norm: float, optimise_betas: bool,
-                      gauss_newton: bool):
+                      b_lin: Tensor, free_idx: Tensor, norm: float, optimise_betas: bool):
     """The L-BFGS variables and ``assemble() -> (x, betas)`` around ``(x_lin, b_lin)``."""
     dtype = x_lin.dtype
     n_free = len(free_idx)
     z = torch.zeros((n_free, NUM_VARS), dtype=dtype, requires_grad=True)
-    if gauss_newton and n_free:
-        pre = GaussNewtonPreconditioner(objective, x_lin, b_lin, norm, with_betas=optimise_betas)
+    if config.precondition and config.preconditioner == "gauss_newton" and n_free:
+        pre = GaussNewtonPreconditioner(objective, x_lin, b_lin, norm, with_betas=optimise_betas,
+                                        jacobian_dtype=getattr(torch, config.jacobian_dtype))
         step = pre.as_function()
         zb = torch.zeros(pre.num_betas, dtype=dtype, requires_grad=optimise_betas)
 
