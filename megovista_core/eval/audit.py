@@ -120,29 +120,53 @@ def frozen_frames(track: HandTrack, params: AuditParams = AuditParams()) -> Bool
     Returns:
         (T,) bool.
     """
-    T = len(track)
+    speed, step_ok = finger_speed(track.joints, track.present)
+    return still_frames(np.nan_to_num(speed, nan=1e9, posinf=1e9) * 1e3, step_ok, track.present,
+                        track.timestamps_ns, params.frozen_window_s, params.frozen_speed_mm_per_frame)
+
+
+def finger_speed(points: Array, present: BoolArray) -> tuple[Array, BoolArray]:
+    """Mean finger speed relative to the wrist, per step.
+
+    Args:
+        points: (T, 21, D) joints or keypoints (any unit), wrist first.
+        present: (T,) which frames have them.
+
+    Returns:
+        (speed (T,): mean over the 20 finger joints of ``‖Δ(j − wrist)‖`` of the step from
+        frame k−1 to k, in ``points``' unit, 0 at frame 0 and where a step is not between two
+        present frames; step_ok (T,): the steps that are).
+    """
+    T = len(points)
+    speed, step_ok = np.zeros(T), np.zeros(T, bool)
+    if T >= 2:
+        rel = points[:, 1:] - points[:, :1]
+        step_ok[1:] = present[1:] & present[:-1]
+        d = np.linalg.norm(rel[1:] - rel[:-1], axis=2).mean(axis=1)
+        speed[1:] = np.where(step_ok[1:], d, 0.0)
+    return speed, step_ok
+
+
+def still_frames(speed: Array, step_ok: BoolArray, present: BoolArray, timestamps_ns: Array,
+                 window_s: float, threshold: float) -> BoolArray:
+    """Frames of a centred ``window_s`` window whose mean ``speed`` (over its valid steps) is
+    below ``threshold``; every frame of such a window is marked, so a still stretch of at
+    least one window is flagged whole. Returns (T,) bool (only ``present`` frames)."""
+    T = len(speed)
     out = np.zeros(T, bool)
     if T < 2:
         return out
-    rel = track.joints[:, 1:] - track.joints[:, :1]
-    # speed[k] belongs to sample k (step from k-1 to k); sample 0 has none.
-    step_ok = np.zeros(T, bool)
-    step_ok[1:] = track.present[1:] & track.present[:-1]
-    speed = np.zeros(T)
-    d = np.linalg.norm(rel[1:] - rel[:-1], axis=2).mean(axis=1) * 1e3
-    speed[1:] = np.where(step_ok[1:], np.nan_to_num(d, nan=1e9, posinf=1e9), 0.0)
-    period = median_period_ns(track.timestamps_ns)
-    win = max(1, int(round(params.frozen_window_s * 1e9 / period)))
+    win = max(1, int(round(window_s * 1e9 / median_period_ns(timestamps_ns))))
     half = win // 2
     mean, usable = _window_mean(speed, step_ok, half)
-    centres = np.nonzero(usable & (mean < params.frozen_speed_mm_per_frame))[0]
+    centres = np.nonzero(usable & (mean < threshold))[0]
     if len(centres):
-        # Dilate every frozen centre by its window: all frames of a frozen window are frozen.
+        # Dilate every still centre by its window: all frames of a still window are still.
         mark = np.zeros(T + 1, np.int64)
         np.add.at(mark, np.clip(centres - half, 0, T), 1)
         np.add.at(mark, np.clip(centres + half + 1, 0, T), -1)
         out = np.cumsum(mark[:T]) > 0
-    return out & track.present
+    return out & present
 
 
 def spike_frames(track: HandTrack, params: AuditParams = AuditParams()) -> BoolArray:

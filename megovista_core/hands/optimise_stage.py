@@ -74,6 +74,12 @@ def observations_from_tracks(tracks, ranges: WristRanges, timestamps_ns: np.ndar
     return SequenceObservations(timestamps_ns, hands)
 
 
+def _observed_keypoints(h) -> np.ndarray:
+    """(T, 21, 2) float32 MID keypoints of the frames the hand was observed in, NaN elsewhere
+    (for the QC's stuck-detector check)."""
+    return np.where(h.present[:, None, None], h.keypoints, np.nan).astype(np.float32)
+
+
 def _optimiser_init(fi) -> HandInit:
     """The front end's per-frame fit as the optimiser's start (one shape per hand)."""
     betas = np.median(fi.betas[fi.valid], axis=0) if np.any(fi.valid) else np.zeros(10)
@@ -117,7 +123,8 @@ def run(params: ManoParams, inputs: StageInputs, workdir: Path, progress: Progre
     np.savez(workdir / "hands_mano.npz", **result.mano_arrays())
     np.savez(workdir / "qc_inputs.npz", timestamps_ns=ts, has_head_pose=result.has_head_pose,
              **{f"{s}_residual": result.hands[s].residual for s in SIDES},
-             **{f"{s}_observed": result.hands[s].observed for s in SIDES})
+             **{f"{s}_observed": result.hands[s].observed for s in SIDES},
+             **{f"{s}_keypoints": _observed_keypoints(obs.hands[s]) for s in SIDES})
     summary = {"model": layers["right"].source, "convergence": result.convergence.to_dict(),
                "init_valid_frames": {s: int(init[s].valid.sum()) for s in SIDES},
                "present_frames": {s: int(result.hands[s].present.sum()) for s in SIDES},

@@ -180,7 +180,8 @@ def reconstruct_head(recording: Path, params: HeadParams, workdir: Path,
         t0 = time.perf_counter()
         report = refine_map(recon, params.refine, log=workdir / "colmap.log")
         times["refine"] = time.perf_counter() - t0
-        s_seed, n_seed = seed_scale(recon, seed, ids) if seed is not None else (float("nan"), 0)
+        s_seed, n_seed, sig_seed = (seed_scale(recon, seed, ids) if seed is not None
+                                    else (float("nan"), 0, float("nan")))
         image_keys = {v: k for k, v in ids.image_ids.items()}
         m = extract_map(recon, image_keys)
         if len(m.frame_pose) < 2:
@@ -223,7 +224,7 @@ def reconstruct_head(recording: Path, params: HeadParams, workdir: Path,
         "map_reprojection_px": report.mean_reprojection_px, "near_points_removed": report.near_removed,
         "seed": None if seed is None else {"keyframe": int(kf[seed.keyframe]), "cameras": list(seed.cameras),
                                             "points": int(len(seed.points_rig))},
-        "seed_scale": s_seed, "seed_points_in_map": n_seed,
+        "seed_scale": s_seed, "seed_scale_sigma": sig_seed, "seed_points_in_map": n_seed,
         "localised_frames": int((status != "interpolated").sum()),
         "interpolated_frames": interpolated,
         "median_pnp_inliers": float(np.median(poses.inliers[status == "pnp"])) if np.any(status == "pnp") else 0.0,

@@ -110,12 +110,14 @@ def write_seed_reconstruction(database: Path, seed: Seed, ids: DatabaseIds, out:
     rec.write(str(out))
 
 
-def seed_scale(rec: pycolmap.Reconstruction, seed: Seed, ids: DatabaseIds) -> tuple[float, int]:
-    """Median ratio of the finished map's depths to the seed's (in the seed frame), and the
-    number of seed points still in the map. 1 means the map kept the calibrated scale."""
+def seed_scale(rec: pycolmap.Reconstruction, seed: Seed, ids: DatabaseIds) -> tuple[float, int, float]:
+    """Median ratio of the finished map's depths to the seed's (in the seed frame), the
+    number of seed points still in the map, and the median's standard error (relative, from
+    the spread of the log-ratios: 1.2533 · 1.4826 · MAD / √n; two-view depths are noisy at low
+    resolution, so a scale is only as good as this). 1 means the map kept the calibrated scale."""
     mid_id = ids.image_ids[(seed.keyframe, "mid")]
     if mid_id not in rec.images or not rec.images[mid_id].has_pose:
-        return float("nan"), 0
+        return float("nan"), 0, float("nan")
     T = rec.images[mid_id].frame.rig_from_world
     Rm, tm = T.rotation.matrix(), np.asarray(T.translation)
     ratios = []
@@ -131,5 +133,8 @@ def seed_scale(rec: pycolmap.Reconstruction, seed: Seed, ids: DatabaseIds) -> tu
         Xm = Rm @ rec.points3D[p2.point3D_id].xyz + tm
         ratios.append(np.linalg.norm(Xm) / np.linalg.norm(X))
     if not ratios:
-        return float("nan"), 0
-    return float(np.median(ratios)), len(ratios)
+        return float("nan"), 0, float("nan")
+    lr = np.log(np.asarray(ratios))
+    mad = float(np.median(np.abs(lr - np.median(lr))))
+    sigma = 1.2533 * 1.4826 * mad / np.sqrt(len(lr)) if len(lr) > 1 else float("inf")
+    return float(np.exp(np.median(lr))), len(ratios), float(sigma)

@@ -2,7 +2,8 @@
 
 * **frozen fingers** — finger speed relative to the wrist below 0.02 mm/frame over a 1 s
   window while the hand is present (the audit's frozen signature,
-  :func:`megovista_core.eval.audit.frozen_frames`, run on the labels);
+  :func:`megovista_core.eval.audit.frozen_frames`, run on the labels), or the observed
+  keypoints' below 0.01 px/frame (a stuck detector, which the optimised labels smooth over);
 * **solver spikes** — an out-and-back jump (:func:`megovista_core.eval.audit.spike_frames`) or
   a frame whose optimiser residual exceeds 6× the episode median;
 * **fitted scale** — the metric gauge checked by independent routes: the IMU's acceleration
@@ -23,7 +24,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from megovista_core.eval.audit import AuditParams, frozen_frames, spike_frames
+from megovista_core.eval.audit import AuditParams, finger_speed, frozen_frames, spike_frames, still_frames
 from megovista_core.labels.hands_table import HandsTable
 from megovista_core.qc.imu_scale import ScaleEstimate
 
@@ -37,6 +38,8 @@ class QcParams:
     Attributes:
         frozen_speed_mm_per_frame: finger speed (relative to the wrist) below which a window
             is frozen.
+        frozen_keypoint_px_per_frame: the same on the observed MID keypoints (pixels): below
+            it the detector repeated itself (a stuck detector).
         frozen_window_s: the window, seconds.
         max_frozen_frames: frozen frames tolerated (per episode, all hands).
         spike_factor: a step is large above this multiple of the joint's median step.
@@ -45,12 +48,15 @@ class QcParams:
             median is a spike.
         max_spike_frames: spike frames tolerated.
         max_scale_error: the fitted-scale gate fails at ``|s − 1|`` above this.
+        max_seed_sigma: the stereo-seed route is inconclusive when its scale's standard error
+            is above this (a quarter of ``max_scale_error``: a 2 % error shows at 4σ).
         min_head_coverage: fewest frames with a head pose (fraction).
         min_hand_coverage: fewest frames with a confident observation, per hand (fraction).
         max_listed_ranges: frame ranges listed in a gate's detail (the count is always given).
     """
 
     frozen_speed_mm_per_frame: float = 0.02
+    frozen_keypoint_px_per_frame: float = 0.01
     frozen_window_s: float = 1.0
     max_frozen_frames: int = 0
     spike_factor: float = 6.0
@@ -58,6 +64,7 @@ class QcParams:
     residual_factor: float = 6.0
     max_spike_frames: int = 0
     max_scale_error: float = 0.02
+    max_seed_sigma: float = 0.005
     min_head_coverage: float = 0.95
     min_hand_coverage: float = 0.5
     max_listed_ranges: int = 20
@@ -118,30 +125,40 @@ def frame_ranges(mask: BoolArray, timestamps_ns: NDArray[np.int64] | None = None
     return out
 
 
-def _finger_speed_mm(joints: np.ndarray, present: BoolArray) -> np.ndarray:
-    """(T,) mean finger speed relative to the wrist of the step into each frame, mm/frame
-    (NaN where the step is not between two present frames)."""
-    rel = joints[:, 1:] - joints[:, :1]
-    sp = np.full(len(joints), np.nan)
-    if len(joints) > 1:
-        d = np.linalg.norm(rel[1:] - rel[:-1], axis=2).mean(1) * 1e3
-        ok = present[1:] & present[:-1]
-        sp[1:] = np.where(ok, d, np.nan)
-    return sp
+def _speed(points: np.ndarray, present: BoolArray, scale: float = 1.0) -> np.ndarray:
+    """(T,) mean finger speed relative to the wrist of the step into each frame, times
+    ``scale`` (NaN where the step is not between two present frames)."""
+    sp, ok = finger_speed(points, present)
+    return np.where(ok, sp * scale, np.nan)
 
 
-def frozen_fingers_gate(hands: HandsTable, params: QcParams = QcParams()) -> GateResult:
-    """Frozen fingers on the labels (any frame space; speeds are relative to the wrist).
+def _median(x: np.ndarray) -> float | None:
+    return round(float(np.nanmedian(x)), 5) if np.isfinite(x).any() else None
+
+
+def frozen_fingers_gate(hands: HandsTable, params: QcParams = QcParams(),
+                        keypoints: dict[str, np.ndarray] | None = None) -> GateResult:
+    """Frozen fingers on the labels (any frame space; speeds are relative to the wrist), and
+    on the observations they were fitted to.
+
+    A detector that is stuck repeats its keypoints exactly, while the optimiser's labels still
+    drift a little (the wrist depth, the head's motion and the priors move them), so a stuck
+    stretch is caught on the observations: their mean finger speed relative to the wrist
+    below ``frozen_keypoint_px_per_frame`` over the window (a live detector's noise alone is
+    tens of times that).
 
     Args:
         hands: the label hand table (``left``, ``right``), joints in metres.
         params: thresholds.
+        keypoints: side -> (T, 21, 2) the observed MID keypoints (pixels; NaN where the hand
+            was not observed) on the labels' frames, or None to check the labels only.
 
     Returns:
         value: frozen frames over all hands; threshold: ``max_frozen_frames``.
     """
     ap = params.audit_params()
     detail: dict[str, Any] = {"speed_threshold_mm_per_frame": params.frozen_speed_mm_per_frame,
+                              "keypoint_threshold_px_per_frame": params.frozen_keypoint_px_per_frame,
                               "window_s": params.frozen_window_s, "hands": {}}
     total = 0
     for side in sorted(hands):
@@ -149,18 +166,28 @@ def frozen_fingers_gate(hands: HandsTable, params: QcParams = QcParams()) -> Gat
         present = tr.present & np.isfinite(tr.joints).all(axis=(1, 2))
         tr_ok = type(tr)(tr.timestamps_ns, present, np.nan_to_num(tr.joints), tr.confidence)
         fz = frozen_frames(tr_ok, ap) if len(tr_ok) else np.zeros(0, bool)
+        sp = _speed(tr_ok.joints, present, 1e3)
+        info: dict[str, Any] = {"frozen_label_frames": int(fz.sum())}
+        kp = None if keypoints is None else keypoints.get(side)
+        if kp is not None and len(kp) == len(tr):
+            seen = np.isfinite(kp).all(axis=(1, 2))
+            kp_ok = np.nan_to_num(kp)
+            ks, kok = finger_speed(kp_ok, seen)
+            fz_obs = still_frames(ks, kok, seen, tr.timestamps_ns, params.frozen_window_s,
+                                  params.frozen_keypoint_px_per_frame) & present
+            info["frozen_observation_frames"] = int(fz_obs.sum())
+            info["median_keypoint_speed_px_per_frame"] = _median(_speed(kp_ok, seen))
+            fz = fz | fz_obs
         n = int(fz.sum())
         total += n
-        sp = _finger_speed_mm(tr_ok.joints, present)
         ranges = frame_ranges(fz, tr.timestamps_ns, params.max_listed_ranges)
         for r in ranges:
             a, b = r["frames"]
             seg = sp[a + 1:b + 1]
             r["mean_finger_speed_mm_per_frame"] = (round(float(np.nanmean(seg)), 5)
                                                    if np.isfinite(seg).any() else None)
-        detail["hands"][side] = {"frozen_frames": n, "ranges": ranges,
-                                 "median_finger_speed_mm_per_frame":
-                                     (round(float(np.nanmedian(sp)), 5) if np.isfinite(sp).any() else None)}
+        detail["hands"][side] = {"frozen_frames": n, **info, "ranges": ranges,
+                                 "median_finger_speed_mm_per_frame": _median(sp)}
     return GateResult("frozen_fingers", float(total), float(params.max_frozen_frames),
                       total <= params.max_frozen_frames, detail)
 
@@ -211,7 +238,7 @@ def solver_spikes_gate(hands: HandsTable, residuals: dict[str, np.ndarray] | Non
 
 
 def fitted_scale_gate(imu: ScaleEstimate | None, seed_scale: float | None,
-                      params: QcParams = QcParams()) -> GateResult:
+                      params: QcParams = QcParams(), seed_sigma: float | None = None) -> GateResult:
     """The metric gauge by independent routes.
 
     Args:
@@ -220,6 +247,8 @@ def fitted_scale_gate(imu: ScaleEstimate | None, seed_scale: float | None,
         seed_scale: the head stage's stereo seed scale against its map (its summary's
             ``seed_scale``; ``s`` with the map ≈ s · seed), or None if not reported.
         params: thresholds.
+        seed_sigma: that scale's standard error (``seed_scale_sigma``); above
+            ``max_seed_sigma`` the route is inconclusive (None: taken as conclusive).
 
     Returns:
         value: the ``s`` of the conclusive route furthest from 1; threshold: ``max_scale_error``
@@ -234,8 +263,15 @@ def fitted_scale_gate(imu: ScaleEstimate | None, seed_scale: float | None,
     else:
         routes["imu"] = {"conclusive": False, "reason": "no IMU"}
     if seed_scale is not None and np.isfinite(seed_scale) and seed_scale > 0:
-        routes["stereo_seed"] = {"scale": round(float(seed_scale), 6), "conclusive": True}
-        values.append(("stereo_seed", float(seed_scale)))
+        route: dict[str, Any] = {"scale": round(float(seed_scale), 6), "conclusive": True}
+        if seed_sigma is not None:
+            route["sigma"] = round(float(seed_sigma), 6)
+            if not (np.isfinite(seed_sigma) and seed_sigma <= params.max_seed_sigma):
+                route.update(conclusive=False,
+                             reason=f"uncertainty {seed_sigma:.4f} above {params.max_seed_sigma}")
+        routes["stereo_seed"] = route
+        if route["conclusive"]:
+            values.append(("stereo_seed", float(seed_scale)))
     else:
         routes["stereo_seed"] = {"conclusive": False, "reason": "not reported"}
     detail: dict[str, Any] = {"routes": routes, "max_abs_error": params.max_scale_error}

@@ -43,11 +43,12 @@ def run(params: QcStageParams, inputs: StageInputs, workdir: Path, progress: Pro
         ts = rec.frame_timestamps_ns
     progress(0.1, "fitted scale")
     imu_est = estimate_imu_scale(traj, imu, calib, params.imu_scale) if imu is not None else None
-    gates = [fitted_scale_gate(imu_est, head.get("seed_scale"), params.gates)]
+    gates = [fitted_scale_gate(imu_est, head.get("seed_scale"), params.gates, head.get("seed_scale_sigma"))]
     hands = read_hands_csv(mano_dir / "hands_world.csv")
     q = np.load(mano_dir / "qc_inputs.npz")
     progress(0.5, "hand gates")
-    gates.append(frozen_fingers_gate(hands, params.gates))
+    keypoints = {s: q[f"{s}_keypoints"] for s in hands if f"{s}_keypoints" in q.files}
+    gates.append(frozen_fingers_gate(hands, params.gates, keypoints))
     gates.append(solver_spikes_gate(hands, {s: q[f"{s}_residual"] for s in hands}, params.gates))
     interpolated = np.zeros(len(ts), bool)
     interpolated[np.asarray(head.get("interpolated_frames", []), dtype=np.int64)] = True

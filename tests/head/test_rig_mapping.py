@@ -49,7 +49,7 @@ def test_noise_free_sequence_reconstructs_below_0_2_mm(three_camera_sequence, tm
     assert ate < 0.2
     assert rot < 0.01
     assert abs(scale - 1) < 1e-3
-    s, n = seed_scale(rec, seed, ids)
+    s, n, _ = seed_scale(rec, seed, ids)
     assert n > 20 and abs(s - 1) < 1e-3
 
 
@@ -67,7 +67,7 @@ def test_pure_rotation_still_metric(tmp_path) -> None:
     rec, m, seed, ids = _map(seq, tmp_path)
     assert len(m.frame_pose) >= len(seq.R_wr) - 1
     # No translation at all: the scale lives only in the map, via the calibrated baselines.
-    s, n = seed_scale(rec, seed, ids)
+    s, n, _ = seed_scale(rec, seed, ids)
     assert n > 20 and abs(s - 1) < 2e-3
     ks = sorted(m.frame_pose)
     centres = np.array([-m.frame_pose[k][0].T @ m.frame_pose[k][1] for k in ks])

@@ -66,6 +66,29 @@ def test_absent_frames_are_not_frozen(wearer_hands) -> None:
     assert frozen_fingers_gate(h).passed
 
 
+def test_a_stuck_detector_fails_although_the_labels_move(wearer_hands) -> None:
+    """Keypoints repeated exactly for 2 s fail the gate even though the labels' fingers move;
+    a live detector's noise does not."""
+    ep, hands = wearer_hands
+    rng = np.random.default_rng(0)
+    T = len(ep.frame_timestamps_ns)
+    kp = {s: 200 + 30 * rng.standard_normal((T, 21, 2)) for s in hands}
+    kp["left"][5] = np.nan                                    # a frame without the hand
+    live = frozen_fingers_gate(hands, keypoints=kp)
+    assert live.passed and live.detail["hands"]["right"]["frozen_observation_frames"] == 0
+    # A still hand seen by a live detector (noise 0.2 px) is not stuck either.
+    still = {s: 200 + 0.2 * rng.standard_normal((T, 21, 2)) for s in hands}
+    assert frozen_fingers_gate(hands, keypoints=still).passed
+    stuck = copy.deepcopy(kp)
+    stuck["right"][60:180] = stuck["right"][60]
+    g = frozen_fingers_gate(hands, keypoints=stuck)
+    right = g.detail["hands"]["right"]
+    assert not g.passed and right["frozen_label_frames"] == 0
+    (r,) = right["ranges"]
+    a, b = r["frames"]
+    assert abs(a - 60) <= 3 and abs(b - 179) <= 3 and right["frozen_observation_frames"] >= 110
+
+
 # ---------------------------------------------------------------- solver spikes
 def test_spikes_out_and_back_and_residual(wearer_hands) -> None:
     ep, hands = wearer_hands
@@ -146,3 +169,13 @@ def test_qc_json_round_trip(tmp_path: Path, wearer_hands) -> None:
         read_qc_json(tmp_path / "bad.json")
     assert QcReport([]).verdict == "fail"  # nothing checked, nothing published
     assert GateResult("x", float("nan"), 1.0, False).to_dict()["value"] is None
+
+
+def test_an_uncertain_stereo_seed_is_inconclusive() -> None:
+    """A seed scale from noisy two-view depths decides nothing: 1.019 ± 0.009 neither passes
+    nor fails the gate on its own; ± 0.002 it does."""
+    g = fitted_scale_gate(None, 1.019, seed_sigma=0.009)
+    assert not g.passed and g.value is None and not g.detail["routes"]["stereo_seed"]["conclusive"]
+    assert fitted_scale_gate(None, 1.019, seed_sigma=0.002).passed
+    assert not fitted_scale_gate(None, 1.03, seed_sigma=0.002).passed
+    assert not fitted_scale_gate(None, 1.0, seed_sigma=float("nan")).passed
