@@ -49,6 +49,9 @@ class ImuScaleParams:
         max_sigma: an estimate less certain than this (1σ) is inconclusive.
         huber_k: Huber threshold of the IRLS, in robust standard deviations.
         max_frame_gap: largest relative deviation of a window's frame spacing from h.
+        min_blocks: fewest jackknife blocks (so ``min_blocks · block_s`` seconds of windows)
+            for a conclusive estimate: with fewer the jackknife's spread says little (on a 4 s
+            episode it gave ±0.0018 for an error of 0.013).
     """
 
     step_s: float = 0.25
@@ -58,6 +61,7 @@ class ImuScaleParams:
     max_sigma: float = 0.01
     huber_k: float = 3.0
     max_frame_gap: float = 0.02
+    min_blocks: int = 6
 
 
 @dataclass(frozen=True)
@@ -247,7 +251,10 @@ def estimate_imu_scale(traj: PoseTrajectory, imu: ImuData | None, calibration: R
     est = np.asarray(est)
     sigma = float(np.sqrt((len(est) - 1) / len(est) * np.sum((est - est.mean()) ** 2))) if len(est) >= 2 else np.inf
     reason = ""
-    if excitation < params.min_excitation_m_s2:
+    if nb < params.min_blocks:
+        reason = (f"{span:.1f} s of windows: too short to know the uncertainty "
+                  f"(< {params.min_blocks} blocks of {params.block_s:g} s)")
+    elif excitation < params.min_excitation_m_s2:
         reason = f"excitation {excitation:.3f} m/s² below {params.min_excitation_m_s2}"
     elif not np.isfinite(sigma) or sigma > params.max_sigma:
         reason = f"uncertainty {sigma:.4f} above {params.max_sigma}"

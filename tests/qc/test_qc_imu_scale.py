@@ -16,7 +16,9 @@ from tests.qc.conftest import HeadCase
 def test_noise_free_scale_is_exact(head_2s_exact: HeadCase) -> None:
     c = head_2s_exact
     e = estimate_imu_scale(c.truth, c.imu, c.calibration)
-    assert e.conclusive and abs(e.scale - 1.0) < 1e-3 and e.sigma < 2e-3
+    assert abs(e.scale - 1.0) < 1e-3 and e.sigma < 2e-3
+    # Two seconds are too few blocks for the jackknife to be believed: exact, but inconclusive.
+    assert not e.conclusive and "too short" in e.reason
     assert np.allclose(e.gravity, [0.0, 0.0, -9.81], atol=0.01)
     e5 = estimate_imu_scale(c.scaled(1.05, noisy=False), c.imu, c.calibration)
     assert abs(e5.scale - 1.05) < 1e-3
