@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 from megovista_core.depth.config import DepthParams, DepthRig, RoiParams
 from megovista_core.depth.dense import dense_depth
 from megovista_core.depth.roi import RoiRequest, roi_depth
+from megovista_core.geometry.boxes import keypoint_box
 from megovista_core.sim.bodies import hand_group_id
 from megovista_core.sim.episode import Episode, SimConfig
 
@@ -109,11 +110,8 @@ def truth_requests(ep: Episode, index: int, states: dict, min_joints: int = 10) 
         ok &= model.in_image(uv)
         if ok.sum() < min_joints:
             continue
-        lo, hi = uv[ok].min(0), uv[ok].max(0)
-        pad = np.maximum(0.1 * (hi - lo), 6.0)
-        lo = np.clip(lo - pad, 0, [model.width - 1, model.height - 1])
-        hi = np.clip(hi + pad, 0, [model.width - 1, model.height - 1])
-        reqs.append(RoiRequest((*lo, *hi), (float(uv[0, 0]), float(uv[0, 1])), hand_group_id("wearer", side)))
+        box = keypoint_box(uv, ok, model.width, model.height, 0.1, 6.0)
+        reqs.append(RoiRequest(tuple(box), (float(uv[0, 0]), float(uv[0, 1])), hand_group_id("wearer", side)))
     return reqs
 
 

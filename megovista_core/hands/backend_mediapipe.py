@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from megovista_core.camera.kannala_brandt import KannalaBrandt
+from megovista_core.geometry.boxes import keypoint_box
 from megovista_core.hands.detections import HandDetection
 from megovista_core.hands.views import PerspectiveView, ViewLayout, lower_field_views
 
@@ -124,16 +125,6 @@ def equalize(img: NDArray[np.uint8]) -> NDArray[np.uint8]:
     return cv2.cvtColor(lab, cv2.COLOR_LAB2BGR)
 
 
-def box_of(uv: Array, valid: NDArray[np.bool_], width: int, height: int, margin: float) -> Array:
-    """(4,) box around the valid keypoints, grown by ``margin`` of its size (≥ 4 px), clipped."""
-    pts = uv[valid] if valid.any() else uv
-    lo, hi = pts.min(0), pts.max(0)
-    pad = np.maximum(margin * (hi - lo), 4.0)
-    lo = np.clip(lo - pad, 0, [width - 1, height - 1])
-    hi = np.clip(hi + pad, 0, [width - 1, height - 1])
-    return np.concatenate([lo, hi])
-
-
 def merge_duplicates(cands: list[tuple[HandDetection, float]], radius: float) -> list[HandDetection]:
     """Keep one detection per hand among candidates from overlapping views.
 
@@ -217,7 +208,7 @@ class MediaPipeDetector:
                     continue
                 conf = np.where(ok & inside_view, h.score, np.where(ok, 0.5 * h.score, 0.0))
                 kp = np.concatenate([uv, conf[:, None]], 1)
-                box = box_of(uv, ok, m.width, m.height, self.params.box_margin)
+                box = keypoint_box(uv, ok, m.width, m.height, self.params.box_margin)
                 centrality = float(np.linalg.norm(h.uv - view.center, axis=1).mean() / view.size)
                 cands.append((HandDetection(box, h.score, h.handedness, kp), centrality))
         return merge_duplicates(cands, self.params.duplicate_radius)
@@ -242,5 +233,5 @@ class PerspectiveLandmarker:
         self.close()
 
 
-__all__ = ["MediaPipeDetector", "MediaPipeParams", "PerspectiveLandmarker", "ViewHand", "box_of", "equalize",
+__all__ = ["MediaPipeDetector", "MediaPipeParams", "PerspectiveLandmarker", "ViewHand", "equalize",
            "merge_duplicates", "run_solution"]

@@ -29,7 +29,8 @@ from numpy.typing import NDArray
 
 from megovista_core.camera.kannala_brandt import KannalaBrandt
 from megovista_core.errors import InputError
-from megovista_core.hands.backend_mediapipe import MediaPipeParams, PerspectiveLandmarker, box_of
+from megovista_core.geometry.boxes import keypoint_box
+from megovista_core.hands.backend_mediapipe import MediaPipeParams, PerspectiveLandmarker
 from megovista_core.hands.detections import NUM_KEYPOINTS, HandDetection
 from megovista_core.hands.views import view_towards
 
@@ -176,7 +177,7 @@ class OnnxDetector:
             else:
                 kp = self._landmarks(image, box)
                 if (kp[:, 2] > 0).sum() >= 11:
-                    box = box_of(kp[:, :2], kp[:, 2] > 0, m.width, m.height, 0.1)
+                    box = keypoint_box(kp[:, :2], kp[:, 2] > 0, m.width, m.height, 0.1)
             dets.append(HandDetection(box, float(np.clip(scores[i], 0, 1)),
                                       "right" if right[i] >= 0.5 else "left", kp,
                                       wearer_prob=float(np.clip(wearer[i], 0, 1))))

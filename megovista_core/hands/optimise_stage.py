@@ -74,7 +74,7 @@ def observations_from_tracks(tracks, ranges: WristRanges, timestamps_ns: np.ndar
     return SequenceObservations(timestamps_ns, hands)
 
 
-def _observed_keypoints(h) -> np.ndarray:
+def _observed_keypoints(h: HandObservations) -> np.ndarray:
     """(T, 21, 2) float32 MID keypoints of the frames the hand was observed in, NaN elsewhere
     (for the QC's stuck-detector check)."""
     return np.where(h.present[:, None, None], h.keypoints, np.nan).astype(np.float32)

@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 from megovista_core.camera.kannala_brandt import KannalaBrandt
 from megovista_core.camera.rig import RigCalibration
 from megovista_core.depth.tracks import write_tracks
+from megovista_core.geometry.boxes import keypoint_box
 from megovista_core.geometry.se3 import Rigid3
 from megovista_core.labels.hands_table import read_hands_csv
 from megovista_core.labels.trajectory import read_tum
@@ -179,10 +180,7 @@ def truth_tracks(episode: Path, out: Path, min_joints: int = 5) -> list[tuple[in
             ok &= model.in_image(uv) & (J[:, 2] > -0.5)
             if ok.sum() < min_joints:
                 continue
-            lo, hi = uv[ok].min(0), uv[ok].max(0)
-            m = np.maximum(0.1 * (hi - lo), 4.0)
-            lo = np.clip(lo - m, 0, [model.width - 1, model.height - 1])
-            hi = np.clip(hi + m, 0, [model.width - 1, model.height - 1])
+            lo, hi = np.split(keypoint_box(uv, ok, model.width, model.height, 0.1, 4.0), 2)
             side = key[1].split("_")[-1]
             hands.append({"bbox": [float(v) for v in (*lo, *hi)], "score": 0.9, "handedness": side,
                           "keypoints": [[float(u), float(v), 0.9] for u, v in uv],

@@ -40,14 +40,18 @@ def shape_pass(objective: SequenceObjective, sc: SolverConfig,
     x, b = p.x0, p.betas
     done = 0
     rec: SolveRecord | None = None
-    rest = lambda bb: np.stack([rest_joints(layers[s], bb[i]) for i, s in enumerate(SIDES)])
+    def rest(bb: torch.Tensor) -> np.ndarray:
+        bb = bb.cpu().numpy().astype(np.float64)
+        return np.stack([rest_joints(layers[s], bb[i]) for i, s in enumerate(SIDES)])
+
+    rest_b = rest(b)
     while True:
-        x, b_new, r = solve_lbfgs(objective, sc, optimise_betas=True, start=(x, b),
-                                  max_iterations=min(sc.shape_pass_round, sc.shape_pass_iterations - done))
+        x, b, r = solve_lbfgs(objective, sc, optimise_betas=True, start=(x, b),
+                              max_iterations=min(sc.shape_pass_round, sc.shape_pass_iterations - done))
         done += r.iterations
-        moved = float(np.abs(rest(b_new.cpu().numpy().astype(np.float64))
-                             - rest(b.cpu().numpy().astype(np.float64))).max())
-        b = b_new
+        rest_new = rest(b)
+        moved = float(np.abs(rest_new - rest_b).max())
+        rest_b = rest_new
         if rec is None:
             rec = r
         else:
