@@ -9,7 +9,13 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	# Exactly one OpenCV wheel (pyproject.toml): a venv made before that rule may also hold
+	# opencv-python-headless, whose files overlap contrib's; drop every OpenCV wheel then, so the
+	# install below puts the pinned one back intact.
+	if $(BIN)/python -m pip list --format=freeze | grep -qiE '^opencv-(python|python-headless|contrib-python-headless)=='; then \
+	  $(BIN)/python -m pip uninstall --quiet -y opencv-python opencv-python-headless \
+	    opencv-contrib-python-headless opencv-contrib-python; fi
+	$(BIN)/python -m pip install --quiet -e '.[service,detect,test]'
 	# Project Aria's reader, without its viewer stack (rerun/jupyter need numpy 2, which
 	# mediapipe's hand models cannot have); its core reader runs on numpy 1.26.
 	$(BIN)/python -m pip install --quiet --no-deps projectaria-tools==2.3.0
