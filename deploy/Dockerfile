@@ -7,7 +7,7 @@ ARG PIP_EXTRA_INDEX_URL=""
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 \
     PIP_EXTRA_INDEX_URL=${PIP_EXTRA_INDEX_URL} \
     MEGOVISTA_WORK_DIR=/var/lib/megovista/work MEGOVISTA_MIGRATIONS_DIR=/app/migrations
-# OpenCV (headless) and MediaPipe need glib and libGL at import time.
+# OpenCV (opencv-contrib-python) and MediaPipe need glib and libGL at import time.
 RUN apt-get update \
  && apt-get install -y --no-install-recommends libglib2.0-0 libgl1 libgomp1 \
  && rm -rf /var/lib/apt/lists/*
@@ -15,7 +15,7 @@ WORKDIR /app
 # Dependencies first (cached while only the code changes); versions are pinned in pyproject.toml.
 COPY pyproject.toml README.md ./
 RUN mkdir -p megovista_core services workers && touch megovista_core/__init__.py services/__init__.py workers/__init__.py \
- && pip install . && pip install --no-deps projectaria-tools==2.3.0 \
+ && pip install ".[service,detect]" && pip install --no-deps projectaria-tools==2.3.0 \
  && pip uninstall -y megovista
 COPY megovista_core ./megovista_core
 COPY services ./services
