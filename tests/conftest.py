@@ -6,7 +6,9 @@ from pathlib import Path
 
 import pytest
 
+from megovista_core.camera.kannala_brandt import KannalaBrandt
 from megovista_core.sim.episode import SimConfig, simulate_episode
+from megovista_core.sim.rig_model import make_device
 
 TINY = SimConfig(seed=5, day=1, seconds=1.0, fps=30.0, width=160, height=160, bystanders=1,
                  workers=1)
@@ -18,3 +20,9 @@ def tiny_episode(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("tiny_episode")
     simulate_episode(TINY, out)
     return out
+
+
+@pytest.fixture(scope="session")
+def mid_camera() -> KannalaBrandt:
+    """The simulator's 190° MID fisheye at 800×800."""
+    return make_device(0, 800, 800, ("mid", "left", "right"), True).calibration.mid.model

@@ -19,13 +19,13 @@ from typing import Any
 
 import numpy as np
 
+from megovista_core.detect.detections import read_tracks
 from megovista_core.eval.protocol import evaluate_episode
-from megovista_core.hands.detections import read_tracks
-from megovista_core.hands.init import init_frames
-from megovista_core.hands.mano_layer import hand_layer
-from megovista_core.hands.optimise_stage import init_tables
 from megovista_core.labels.hands_table import write_hands_csv
 from megovista_core.labels.trajectory import read_tum
+from megovista_core.mano.frame_init import init_frames
+from megovista_core.mano.layer import hand_layer
+from megovista_core.mano.stage import init_tables
 from megovista_core.recording.reader import Recording
 
 PAPER_ROWS = [("Dyn-HaMR", 0.73, 1.00, 0.84, 49.18, 184.38, 96.42, 3.50),

@@ -28,7 +28,7 @@ import numpy as np
 from megovista_core.depth.config import DepthParams, DepthRig
 from megovista_core.depth.dense import dense_depth
 from megovista_core.depth.roi import RoiDepth, RoiRequest, roi_depth
-from megovista_core.depth.tracks import TRACKS_FILE, read_tracks
+from megovista_core.detect.detections import TRACKS_FILE, read_tracks, tracks_by_timestamp
 from megovista_core.errors import QualityError
 from megovista_core.pipeline import StageInputs, StageResult, StageSpec, register
 from megovista_core.progress import Progress
@@ -82,7 +82,7 @@ def run(params: DepthParams, inputs: StageInputs, workdir: Path, progress: Progr
     tracks_path = inputs.deps["detect"] / TRACKS_FILE
     if not tracks_path.is_file():
         raise QualityError(f"the detect stage wrote no {TRACKS_FILE} in {inputs.deps['detect']}")
-    tracks = read_tracks(tracks_path)
+    tracks = tracks_by_timestamp(read_tracks(tracks_path))
     kf_dir = workdir / KEYFRAMES_DIR
     statuses: Counter[str] = Counter()
     roi_ms: list[float] = []
@@ -107,7 +107,8 @@ def run(params: DepthParams, inputs: StageInputs, workdir: Path, progress: Progr
                 if hands or is_kf:
                     images = {c: frame.image(c) for c in cams}
                 if hands:
-                    reqs = [RoiRequest(h.bbox, h.wrist, h.track) for h in hands]
+                    reqs = [RoiRequest(tuple(float(v) for v in h.bbox),  # type: ignore[arg-type]
+                                       (float(h.wrist[0]), float(h.wrist[1])), h.track) for h in hands]
                     t0 = time.perf_counter()
                     results = roi_depth(images, reqs, rig)
                     roi_ms.append(1e3 * (time.perf_counter() - t0))

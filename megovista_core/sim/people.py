@@ -1,6 +1,6 @@
 """The wearer's arms and hands, and bystanders, as time functions.
 
-Hands are driven through the one hand model of the house (:mod:`megovista_core.hands`):
+Hands are driven through the one hand model of the house (:mod:`megovista_core.mano`):
 a wrist trajectory of reach-and-hold motions 0.25–0.6 m from the head, a forearm from
 two-link arm IK (elbow down and out), wrist flexion / deviation / pronation within range,
 and finger articulation that blends grasp presets in anatomical angles, inside the
@@ -16,8 +16,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from megovista_core.geometry.so3 import so3_exp, so3_log
-from megovista_core.hands.anatomy import anatomical_to_pose, rom_limits_rad
-from megovista_core.hands.mano_layer import builtin_hand_layer
+from megovista_core.mano.anatomy import anatomical_to_pose, rom_limits_rad
+from megovista_core.mano.layer import builtin_hand_layer
 from megovista_core.sim.motion import HeadMotion
 from megovista_core.sim.signals import MinJerkPath, SineSum
 

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from megovista_core.camera.kannala_brandt import KannalaBrandt
 from megovista_core.camera.rig import RigCalibration
-from megovista_core.depth.tracks import write_tracks
+from megovista_core.detect.detections import FrameDetections, HandDetection, write_frames
 from megovista_core.geometry.boxes import keypoint_box
 from megovista_core.geometry.se3 import Rigid3
 from megovista_core.labels.hands_table import read_hands_csv
@@ -147,14 +147,14 @@ def tilted_scene(rig256: RigCalibration) -> tuple[dict[str, NDArray], NDArray, P
 
 
 # ---------------------------------------------------------------- truth tracks
-def truth_tracks(episode: Path, out: Path, min_joints: int = 5) -> list[tuple[int, list[dict]]]:
+def truth_tracks(episode: Path, out: Path, min_joints: int = 5) -> list[FrameDetections]:
     """Write ``out`` (tracks.jsonl) from a simulated episode's truth.
 
     Wearer hands get tracks 0 (left) and 1 (right), bystander k's hands 2 + 2k (+1 right);
     a hand is listed where at least ``min_joints`` joints project inside MID's image.
 
     Returns:
-        The lines written, ``(timestamp_ns, hands)``.
+        The frames written.
     """
     with Recording(episode / "recording.mcap") as rec:
         calib = rec.calibration
@@ -182,11 +182,11 @@ def truth_tracks(episode: Path, out: Path, min_joints: int = 5) -> list[tuple[in
                 continue
             lo, hi = np.split(keypoint_box(uv, ok, model.width, model.height, 0.1, 4.0), 2)
             side = key[1].split("_")[-1]
-            hands.append({"bbox": [float(v) for v in (*lo, *hi)], "score": 0.9, "handedness": side,
-                          "keypoints": [[float(u), float(v), 0.9] for u, v in uv],
-                          "track": track_id[key], "owner": key[0]})
-        lines.append((int(ts), hands))
-    write_tracks(out, lines)
+            hands.append(HandDetection(np.concatenate([lo, hi]), 0.9, side,
+                                       np.concatenate([uv, np.full((len(uv), 1), 0.9)], 1),
+                                       track=track_id[key], owner=key[0]))
+        lines.append(FrameDetections(int(ts), hands))
+    write_frames(out, lines, with_tracking=True)
     return lines
 
 

@@ -14,7 +14,7 @@ import pytest
 
 from megovista_core.depth.config import DepthParams
 from megovista_core.depth.stage import HANDS_HEADER, keyframe_indices, run
-from megovista_core.depth.tracks import read_tracks
+from megovista_core.detect.detections import read_tracks, tracks_by_timestamp
 from megovista_core.errors import InputError, QualityError
 from megovista_core.labels.hands_table import read_hands_csv
 from megovista_core.labels.trajectory import read_tum
@@ -47,7 +47,7 @@ def test_hands_csv_follows_the_contract(stage_out, tiny_tracks: Path, tiny_episo
     with open(work / "hands.csv", newline="") as f:
         rows = list(csv.reader(f))
     assert rows[0] == HANDS_HEADER
-    tracks = read_tracks(tiny_tracks / "tracks.jsonl")
+    tracks = tracks_by_timestamp(read_tracks(tiny_tracks / "tracks.jsonl"))
     expected = [(ts, h) for ts, hs in sorted(tracks.items()) for h in hs]
     assert len(rows) - 1 == len(expected) == result.summary["hand_rows"] > 0
     truth = read_tum(tiny_episode / "truth" / "world_from_rig.tum")
@@ -128,8 +128,8 @@ def test_bad_onnx_plugin_is_an_input_error(tmp_path: Path, tiny_episode: Path, t
             StageInputs(tiny_episode / "recording.mcap", {"ingest": work, "detect": tiny_tracks}), work, silent)
 
 
-@pytest.mark.skipif(importlib.util.find_spec("megovista_core.hands.stage") is None,
-                    reason="the detect stage (megovista_core.hands.stage) is not in this tree")
+@pytest.mark.skipif(importlib.util.find_spec("megovista_core.detect.stage") is None,
+                    reason="the detect stage (megovista_core.detect.stage) is not in this tree")
 def test_process_command_runs_the_depth_stage(tiny_episode: Path, tmp_path: Path) -> None:
     from megovista_core.cli import main
 

@@ -12,10 +12,10 @@ from mcap.reader import make_reader
 
 from megovista_core.geometry.se3 import Rigid3
 from megovista_core.geometry.so3 import angle_between
-from megovista_core.hands.anatomy import pose_to_anatomical, rom_limits_rad
-from megovista_core.hands.mano_layer import builtin_hand_layer
 from megovista_core.labels.hands_table import read_hands_csv
 from megovista_core.labels.trajectory import read_tum
+from megovista_core.mano.anatomy import pose_to_anatomical, rom_limits_rad
+from megovista_core.mano.layer import builtin_hand_layer
 from megovista_core.recording.reader import Recording
 from megovista_core.recording.validate import validate_recording
 from megovista_core.sim.episode import Episode
