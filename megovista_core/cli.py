@@ -84,7 +84,7 @@ def cmd_import(a: argparse.Namespace) -> int:
 
 
 def cmd_bench(a: argparse.Namespace) -> int:
-    from megovista_core.bench import run_bench
+    from benchmarks.runner import run_bench
 
     run_bench(Path(a.out), quick=a.quick, with_baseline=not a.no_baseline, with_depth=not a.no_depth)
     return 0

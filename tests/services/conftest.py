@@ -21,7 +21,7 @@ from typing import Callable, Iterator
 
 import pytest
 
-from services import devservers as dv
+from benchmarks import devservers as dv
 from services.settings import ServiceSettings
 from tests.services.graph_for_tests import GRAPH_PATH
 

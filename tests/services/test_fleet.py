@@ -15,10 +15,10 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
+from benchmarks.localfleet import FleetProcess, LocalFleet
 from services.api import create_app
 from services.auth import create_api_key
 from services.context import ServiceContext, build_context
-from services.localfleet import FleetProcess, LocalFleet
 from services.models import Event, StageRun
 from services.settings import ServiceSettings
 from services.storage import keys
@@ -48,7 +48,7 @@ class Fleet:
 @pytest.fixture(scope="module")
 def fleet(pg_url: str, redis_broker: tuple[str, str], s3_endpoint: str,
           tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fleet]:
-    from services import devservers as dv
+    from benchmarks import devservers as dv
 
     broker, prefix = redis_broker
     bucket = f"megovista-fleet-{uuid.uuid4().hex[:8]}"

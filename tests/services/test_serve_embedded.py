@@ -15,8 +15,8 @@ from pathlib import Path
 
 import httpx
 
-from services.devservers import free_port
-from services.localfleet import REPO_ROOT
+from benchmarks.devservers import free_port
+from benchmarks.localfleet import REPO_ROOT
 from tests.services.graph_for_tests import GRAPH_PATH
 from tests.services.helpers import upload, wait_state
 

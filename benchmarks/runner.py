@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from megovista_core.bench.episodes import bench_plan, ensure_episode
-from megovista_core.bench.hands_table import average_rows, format_hand_table, hand_rows_for_episode
-from megovista_core.bench.head_table import baseline_scores, format_head_table, session_rows
+from benchmarks.episodes import bench_plan, ensure_episode
+from benchmarks.hands_table import average_rows, format_hand_table, hand_rows_for_episode
+from benchmarks.head_table import baseline_scores, format_head_table, session_rows
 from megovista_core.eval.handeye import handeye_from_folders
 from megovista_core.eval.protocol import evaluate_episode, read_cluster_from_rig
 from megovista_core.geometry.so3 import so3_log
@@ -84,7 +84,7 @@ def run_bench(out: Path, quick: bool = False, with_baseline: bool = True, with_d
         tables["hands"] = average_rows(hand_eps)
         text += [format_hand_table(tables["hands"]), ""]
     if with_depth:
-        from megovista_core.depth.bench import depth_bench, format_depth_table
+        from benchmarks.depth import depth_bench, format_depth_table
 
         tables["depth"] = depth_bench(quick=quick)
         text += [format_depth_table(tables["depth"]), ""]

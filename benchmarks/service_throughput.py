@@ -7,7 +7,7 @@ episodes one at a time on an idle fleet (the queue-to-first-stage latency withou
 then a batch uploaded first and committed back to back (throughput: episodes from the first
 commit to the last publication; commit validates each recording in the API process, as in
 production). Episodes are short simulated recordings with distinct seeds, so none is
-deduplicated. Run: ``python -m services.bench --workers 1 2 --episodes 8``.
+deduplicated. Run: ``python -m benchmarks.service_throughput --workers 1 2 --episodes 8``.
 """
 
 from __future__ import annotations
@@ -65,11 +65,12 @@ def service_throughput(workers: int = 1, episodes: int = 8, idle_probes: int = 3
     import redis
     from fastapi.testclient import TestClient
 
-    from services import db as dbmod, devservers as dv
+    from benchmarks import devservers as dv
+    from benchmarks.localfleet import LocalFleet
+    from services import db as dbmod
     from services.api import create_app
     from services.auth import create_api_key
     from services.context import build_context
-    from services.localfleet import LocalFleet
     from services.settings import ServiceSettings
 
     tmp = Path(tempfile.mkdtemp(prefix="megovista-bench-"))
