@@ -22,14 +22,15 @@ from megovista_core.eval.handeye import handeye_from_folders
 from megovista_core.eval.protocol import evaluate_episode, read_cluster_from_rig
 from megovista_core.geometry.so3 import so3_log
 from megovista_core.head.baseline import monocular_baseline
-from megovista_core.pipeline import STAGE_ORDER, publish_labels, run_local, stages
+from megovista_core.pipeline import local_plan, publish_labels, run_local
 from megovista_core.progress import progress_printer
 
 
-def _process(recording: Path, out: Path, names: list[str], detections: Path | None) -> tuple[dict, dict]:
-    runs = run_local(recording, out / "work", names, {},
-                     {"detections": detections} if detections else {}, progress_factory=progress_printer)
-    publish_labels(runs, out)
+def _process(recording: Path, out: Path, names: list[str] | None, detections: Path | None) -> tuple[dict, dict]:
+    plan = local_plan(names)
+    runs = run_local(recording, out / "work", plan, inputs={"detections": detections},
+                     progress_factory=progress_printer)
+    publish_labels(plan, runs, out)
     return {n: r.manifest for n, r in runs.items()}, {n: r.folder for n, r in runs.items()}
 
 
@@ -38,7 +39,6 @@ def run_bench(out: Path, quick: bool = False, with_baseline: bool = True, with_d
     t_start = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     plan = bench_plan(quick)
-    available = [n for n in STAGE_ORDER if n in stages()]
     X: dict[int, object] = {}  # the day's cluster_from_rig from its calibration capture
     handeye: dict[int, dict] = {}
     results = []
@@ -57,7 +57,7 @@ def run_bench(out: Path, quick: bool = False, with_baseline: bool = True, with_d
                                "error_vs_truth_deg": float(np.degrees(np.linalg.norm(so3_log(err.R)))),
                                "error_vs_truth_mm": float(1000 * np.linalg.norm(err.t))}
             continue
-        manifests, folders = _process(folder / "recording.mcap", labels, available, folder / "detections.jsonl")
+        manifests, folders = _process(folder / "recording.mcap", labels, None, folder / "detections.jsonl")
         report = evaluate_episode(labels, folder / "reference", labels.parent / f"calib-d{ep.day}" / "cluster_from_rig.json",
                                   folder / "recording.mcap")
         row = {"name": ep.name, "day": ep.day, "eval": report,

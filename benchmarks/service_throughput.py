@@ -70,6 +70,7 @@ def service_throughput(workers: int = 1, episodes: int = 8, idle_probes: int = 3
     from services import db as dbmod
     from services.api import create_app
     from services.auth import create_api_key
+    from services.broker import CeleryDispatcher
     from services.context import build_context
     from services.settings import ServiceSettings
 
@@ -90,7 +91,7 @@ def service_throughput(workers: int = 1, episodes: int = 8, idle_probes: int = 3
                                    redis_key_prefix=prefix, graph=graph, stages=stages,
                                    allow_ungated_publish=stages is not None, heartbeat_s=2.0,
                                    lease_ttl_s=30.0, reconcile_interval_s=5.0, work_dir=tmp / "api")
-        ctx = build_context(settings, create_bucket=True)
+        ctx = build_context(settings, CeleryDispatcher.for_settings, create_bucket=True)
         fleet = LocalFleet(settings.with_(work_dir=tmp / "workers"), tmp / "logs")
         fleet.wait_ready(fleet.start_beat(), marker="beat: Starting")
         procs = [fleet.start_worker(f"bench{i}") for i in range(workers)]

@@ -1,15 +1,24 @@
-"""The ``megovista`` command line (DESIGN 9). Exit codes: 0 success, 2 bad input, 1 otherwise."""
+"""The ``megovista`` command line (DESIGN 9). Exit codes: 0 success, 2 bad input, 1 otherwise.
+
+The library's own commands are here; the service's (``serve``, ``db``, ``apikey``), the fleet's
+(``worker``, ``beat``) and the benchmark (``bench``) join through the ``megovista.commands``
+entry-point group, so the library imports none of them (an install without the ``service``
+extra simply has no service commands).
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Sequence
 
 from megovista_core.errors import InputError, MegovistaError
 from megovista_core.progress import progress_printer
+
+COMMAND_ENTRY_POINTS = "megovista.commands"
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -40,15 +49,35 @@ def cmd_validate(a: argparse.Namespace) -> int:
     return 0
 
 
+def _params_arg(text: str) -> dict:
+    """``--params``: a JSON object, inline or ``@FILE``."""
+    try:
+        raw = Path(text[1:]).read_text() if text.startswith("@") else text
+        value = json.loads(raw)
+    except (OSError, ValueError) as e:
+        raise argparse.ArgumentTypeError(f"--params must be a JSON object or @FILE: {e}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError("--params must be a JSON object {stage: {field: value}}")
+    return value
+
+
+def _input_arg(text: str) -> tuple[str, str]:
+    name, sep, path = text.partition("=")
+    if not sep or not name or not path:
+        raise argparse.ArgumentTypeError(f"--input is NAME=PATH, got {text!r}")
+    return name, path
+
+
 def cmd_process(a: argparse.Namespace) -> int:
-    from megovista_core.pipeline import STAGE_ORDER, publish_labels, run_local, stages
+    from megovista_core.pipeline import local_plan, publish_labels, run_local
 
     out = Path(a.out)
-    wanted = a.stages or [n for n in STAGE_ORDER if n in stages()]
-    user = {"detections": a.detections, "mano_dir": a.mano_dir, "stereo_onnx": a.stereo_onnx}
-    runs = run_local(Path(a.recording), out / "work", wanted, {},
-                     {k: Path(v) for k, v in user.items() if v}, progress_factory=progress_printer)
-    manifest = publish_labels(runs, out)
+    plan = local_plan(a.stages)
+    inputs = {"detections": a.detections, "mano_dir": a.mano_dir, "stereo_onnx": a.stereo_onnx,
+              "hand_detector_onnx": a.hand_detector_onnx, **dict(a.input or [])}
+    runs = run_local(Path(a.recording), out / "work", plan, a.params, inputs,
+                     progress_factory=progress_printer)
+    manifest = publish_labels(plan, runs, out)
     for name, r in runs.items():
         state = "reused" if r.skipped else f"{r.manifest['wall_time_s']:.1f} s"
         print(f"{name:>8}: {state}  ({r.folder})")
@@ -80,13 +109,6 @@ def cmd_import(a: argparse.Namespace) -> int:
 
     report = run_import(a.format, Path(a.src), Path(a.out), a)
     print(json.dumps(report.to_dict(), indent=2) if a.json else report.text())
-    return 0
-
-
-def cmd_bench(a: argparse.Namespace) -> int:
-    from benchmarks.runner import run_bench
-
-    run_bench(Path(a.out), quick=a.quick, with_baseline=not a.no_baseline, with_depth=not a.no_depth)
     return 0
 
 
@@ -126,6 +148,12 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--detections", help="external detections (DESIGN 4.2, JSON Lines)")
     pr.add_argument("--mano-dir", help="folder with the official MANO_RIGHT.pkl / MANO_LEFT.pkl")
     pr.add_argument("--stereo-onnx", help="a FoundationStereo ONNX export")
+    pr.add_argument("--hand-detector-onnx", help="an ego-aware hand detector (ONNX; with the onnx backend)")
+    pr.add_argument("--input", action="append", type=_input_arg, metavar="NAME=PATH",
+                    help="another user input a (plug-in) stage declares")
+    pr.add_argument("--params", type=_params_arg, default=None,
+                    help='stage parameters, nested JSON (or @FILE): \'{"qc": {"gates": {"max_scale_error": 0.03}}}\'; '
+                         '{"detect": {"preset": "mediapipe"}} picks a preset')
     pr.add_argument("--stages", nargs="+", help="stages to run (dependencies are added)")
     pr.set_defaults(func=cmd_process)
 
@@ -163,20 +191,17 @@ def build_parser() -> argparse.ArgumentParser:
     im.add_argument("--json", action="store_true", help="print the report as JSON")
     im.set_defaults(func=cmd_import)
 
-    b = sub.add_parser("bench", help="the paper-style tables and timings, side by side")
-    b.add_argument("--quick", action="store_true", help="a short version (small, short episodes)")
-    b.add_argument("--out", default="bench", help="episodes, labels and reports go here (cached)")
-    b.add_argument("--no-baseline", action="store_true", help="skip the monocular COLMAP baseline")
-    b.add_argument("--no-depth", action="store_true", help="skip the depth-stage table")
-    b.set_defaults(func=cmd_bench)
-
     d = sub.add_parser("demo", help="the main job on the embedded default (no servers)")
     d.add_argument("out", nargs="?", default="demo")
     d.add_argument("--seconds", type=float, default=4.0)
     d.add_argument("--size", type=_size, default=(400, 400))
     d.set_defaults(func=cmd_demo)
-    from services.cli import add_service_commands
-    add_service_commands(sub)
+    for ep in entry_points(group=COMMAND_ENTRY_POINTS):
+        try:
+            add = ep.load()
+        except ImportError:  # an extra that is not installed (e.g. megovista[service])
+            continue
+        add(sub)
     return p
 
 

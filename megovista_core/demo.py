@@ -18,7 +18,7 @@ from megovista_core.progress import progress_printer
 def run_demo(out: Path, seconds: float = 4.0, size: tuple[int, int] = (400, 400)) -> int:
     """Run the demo into ``out``; returns the exit code (0: labels passed QC)."""
     from megovista_core.eval.protocol import evaluate_episode, format_report
-    from megovista_core.pipeline import STAGE_ORDER, publish_labels, run_local, stages
+    from megovista_core.pipeline import local_plan, publish_labels, run_local
     from megovista_core.recording.validate import validate_recording
     from megovista_core.sim.episode import SimConfig, simulate_episode
 
@@ -33,10 +33,10 @@ def run_demo(out: Path, seconds: float = 4.0, size: tuple[int, int] = (400, 400)
           f"{report['wall_time_s']:.1f} s; " + validate_recording(episode / "recording.mcap").text().splitlines()[0],
           flush=True)
     print(f"[2/3] processing in embedded mode into {labels}", flush=True)
-    names = [n for n in STAGE_ORDER if n in stages()]
-    runs = run_local(episode / "recording.mcap", labels / "work", names, {},
-                     {"detections": episode / "detections.jsonl"}, progress_factory=progress_printer)
-    publish_labels(runs, labels)
+    plan = local_plan()
+    runs = run_local(episode / "recording.mcap", labels / "work", plan,
+                     inputs={"detections": episode / "detections.jsonl"}, progress_factory=progress_printer)
+    publish_labels(plan, runs, labels)
     for name, r in runs.items():
         took = "reused" if r.skipped else f"{r.manifest['wall_time_s']:.1f} s"
         print(f"      {name:>7}: {took}", flush=True)

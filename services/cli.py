@@ -1,5 +1,9 @@
-"""Service subcommands of ``megovista``: ``serve [--embedded]``, ``worker [-Q QUEUES]``, ``beat``,
-``db upgrade``, ``apikey create``.
+"""Service subcommands of ``megovista``: ``serve [--embedded]``, ``db upgrade``, ``apikey create``
+(the fleet's ``worker`` and ``beat`` are in :mod:`workers.cli`). They join the ``megovista``
+command line through the ``megovista.commands`` entry-point group.
+
+``megovista serve`` is the API's composition root: it builds the context with the dispatcher of
+its mode (a :class:`~services.broker.CeleryDispatcher`, or embedded mode's in-process queue).
 
 Fleet processes read their settings from ``MEGOVISTA_*`` variables
 (:meth:`services.settings.ServiceSettings.from_env`); ``--embedded`` builds them from one data
@@ -12,11 +16,10 @@ import argparse
 import json
 import logging
 import os
-import tempfile
 from dataclasses import fields
 from pathlib import Path
 
-from services.settings import ServiceSettings
+from services.settings import ServiceSettings, parse_plugins
 
 DEFAULT_DATA = "megovista-data"
 # What --embedded decides itself (SQLite, the folder store, no broker, scratch under --data).
@@ -25,9 +28,11 @@ EMBEDDED_OWN = {"database_url", "store_url", "broker_url", "work_dir", "s3_endpo
 
 
 def _settings(a: argparse.Namespace) -> ServiceSettings:
-    over = {}
+    over: dict = {}
     if getattr(a, "workers", None):
         over["embedded_workers"] = a.workers
+    if getattr(a, "plugin", None):
+        over["plugins"] = parse_plugins(a.plugin)
     if getattr(a, "embedded", False):
         env = ServiceSettings.from_env()  # everything but where the data lives
         keep = {f.name: getattr(env, f.name) for f in fields(env) if f.name not in EMBEDDED_OWN}
@@ -36,7 +41,7 @@ def _settings(a: argparse.Namespace) -> ServiceSettings:
     return ServiceSettings.from_env(**over)
 
 
-def _logging(level: str = "INFO") -> None:
+def configure_logging(level: str = "INFO") -> None:
     logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
@@ -46,16 +51,17 @@ def cmd_serve(a: argparse.Namespace) -> int:
 
     from services.api import create_app
 
-    _logging(a.log_level)
+    configure_logging(a.log_level)
     settings = _settings(a)
     if a.embedded:
         from services.embedded import start_embedded
 
         ctx, rec = start_embedded(settings)
     else:
+        from services.broker import CeleryDispatcher
         from services.context import build_context
 
-        ctx, rec = build_context(settings), None
+        ctx, rec = build_context(settings, CeleryDispatcher.for_settings), None
     print(json.dumps({"listening": f"http://{a.host}:{a.port}", "embedded": bool(a.embedded),
                       "plan": list(ctx.plan.stages), "publication_rule": ctx.plan.publication_rule,
                       "database": ctx.db.engine.url.render_as_string(hide_password=True),
@@ -67,47 +73,6 @@ def cmd_serve(a: argparse.Namespace) -> int:
         if rec is not None:
             rec.stop()
         ctx.close()
-    return 0
-
-
-def cmd_worker(a: argparse.Namespace) -> int:
-    from services.context import build_context
-    from services.dispatch import CONTROL_QUEUE
-    from workers.celery_app import make_celery
-
-    _logging(a.log_level)
-    settings = ServiceSettings.from_env()
-    if settings.broker_url is None:
-        raise SystemExit("error: a worker needs MEGOVISTA_BROKER_URL (embedded mode runs workers in-process)")
-    ctx = build_context(settings)  # checks the plan, the store and the database settings
-    queues = a.queues or ",".join(list(ctx.plan.stages) + [CONTROL_QUEUE])
-    unknown = sorted(set(queues.split(",")) - set(ctx.plan.stages) - {CONTROL_QUEUE})
-    if unknown:  # a stage not in the core yet: its worker waits for the stage to land
-        logging.getLogger(__name__).warning(
-            "queue(s) %s name no stage of the plan (%s); they stay empty until such a stage "
-            "is registered", ", ".join(unknown), ", ".join(ctx.plan.stages))
-    ctx.db.dispose()
-    app = make_celery(settings, ctx.plan)
-    argv = ["worker", "-Q", queues, "--concurrency", str(a.concurrency), "--loglevel", a.log_level,
-            "--prefetch-multiplier", "1", "--without-gossip", "--without-mingle"]
-    if a.hostname:
-        argv += ["--hostname", a.hostname]
-    if a.pool:
-        argv += ["--pool", a.pool]
-    app.worker_main(argv)
-    return 0
-
-
-def cmd_beat(a: argparse.Namespace) -> int:
-    from services.graph import load_graph, make_plan
-    from workers.celery_app import make_celery
-
-    _logging(a.log_level)
-    settings = ServiceSettings.from_env()
-    plan = make_plan(load_graph(settings.graph), settings.stages, settings.allow_ungated_publish)
-    app = make_celery(settings, plan)
-    schedule = a.schedule or str(Path(tempfile.gettempdir()) / f"megovista-beat-{os.getpid()}")
-    app.start(["beat", "--schedule", schedule, "--loglevel", a.log_level])
     return 0
 
 
@@ -142,7 +107,7 @@ def cmd_apikey_create(a: argparse.Namespace) -> int:
 
 
 def add_service_commands(sub: argparse._SubParsersAction) -> None:
-    """Add ``serve``, ``worker``, ``beat``, ``db`` and ``apikey`` to the ``megovista`` parser."""
+    """Add ``serve``, ``db`` and ``apikey`` to the ``megovista`` parser."""
 
     def embedded_flags(p: argparse.ArgumentParser) -> None:
         p.add_argument("--embedded", action="store_true",
@@ -154,21 +119,11 @@ def add_service_commands(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--host", default=os.environ.get("MEGOVISTA_API_HOST", "127.0.0.1"))
     s.add_argument("--port", type=int, default=int(os.environ.get("MEGOVISTA_API_PORT", "8000")))
     s.add_argument("--workers", type=int, default=0, help="in-process stage threads (embedded)")
+    s.add_argument("--plugin", action="append", metavar="NAME=PATH",
+                   help="a plug-in input of the in-process workers: mano_dir=DIR, stereo_onnx=FILE, "
+                        "hand_detector_onnx=FILE (repeatable; or MEGOVISTA_PLUGINS)")
     s.add_argument("--log-level", default="info")
     s.set_defaults(func=cmd_serve)
-
-    w = sub.add_parser("worker", help="run a Celery worker on some stage queues")
-    w.add_argument("-Q", "--queues", help="comma-separated queues (default: every stage and control)")
-    w.add_argument("-c", "--concurrency", type=int, default=1)
-    w.add_argument("-n", "--hostname", help="worker node name")
-    w.add_argument("--pool", help="Celery pool (default prefork)")
-    w.add_argument("--log-level", default="INFO")
-    w.set_defaults(func=cmd_worker)
-
-    b = sub.add_parser("beat", help="run the scheduler that sends the reconciler every interval")
-    b.add_argument("--schedule", help="beat's schedule file")
-    b.add_argument("--log-level", default="INFO")
-    b.set_defaults(func=cmd_beat)
 
     d = sub.add_parser("db", help="database migrations")
     dsub = d.add_subparsers(dest="db_command", required=True)

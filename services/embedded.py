@@ -1,8 +1,10 @@
 """Embedded mode: the API, SQLite, the local-folder store and in-process workers in one process.
 
 The same code paths as the fleet — the API, the orchestrator, the executor, the reconciler —
-with :class:`~services.dispatch.InProcessDispatcher` in place of Celery and a timer thread in
-place of beat. Nothing to install: ``megovista serve --embedded``.
+with :class:`~services.dispatch.LocalQueue` in place of the Redis broker, :class:`LocalWorkers`
+threads in place of Celery worker processes and a timer thread in place of beat. Nothing to
+install: ``megovista serve --embedded``. This module is embedded mode's composition root: it
+builds the queue, the context over it, then the workers over both.
 """
 
 from __future__ import annotations
@@ -13,9 +15,61 @@ from pathlib import Path
 
 from services import db as dbmod
 from services.context import ServiceContext, build_context
+from services.dispatch import LocalQueue
+from services.executor import Outcome, execute_stage
+from services.reconciler import reconcile
 from services.settings import ServiceSettings
+from services.webhooks import deliver
 
 log = logging.getLogger(__name__)
+
+
+class LocalWorkers:
+    """Threads that take messages from a :class:`LocalQueue` and run them with the executor a
+    Celery task uses: ``stage_threads`` for stage runs, one for webhook deliveries.
+
+    Args:
+        ctx: the context whose dispatcher is ``queue``.
+        queue: the queue to consume.
+        stage_threads: concurrent stage runs.
+    """
+
+    def __init__(self, ctx: ServiceContext, queue: LocalQueue, stage_threads: int = 1) -> None:
+        self.ctx, self.queue = ctx, queue
+        self._threads = [threading.Thread(target=self._stage_loop, daemon=True, name=f"megovista-stage-{i}")
+                         for i in range(max(1, stage_threads))]
+        self._threads.append(threading.Thread(target=self._webhook_loop, daemon=True, name="megovista-webhook"))
+
+    def start(self) -> "LocalWorkers":
+        for t in self._threads:
+            t.start()
+        return self
+
+    def _stage_loop(self) -> None:
+        while (msg := self.queue.get_stage()) is not None:
+            episode_id, stage = msg
+            try:
+                res = execute_stage(self.ctx, episode_id, stage, owner=f"embedded:{threading.get_ident()}")
+            except Exception:  # the reconciler heals what is left behind
+                log.exception("stage %s of %s crashed outside its run", stage, episode_id)
+                continue
+            if res.outcome == Outcome.RETRY:
+                self.queue.send_stage(episode_id, stage, "", countdown=res.retry_in_s or 0.0)
+
+    def _webhook_loop(self) -> None:
+        while (delivery := self.queue.get_webhook()) is not None:
+            try:
+                delay = deliver(self.ctx, delivery)
+            except Exception:
+                log.exception("webhook delivery %s crashed", delivery)
+                continue
+            if delay is not None:
+                self.queue.send_webhook(delivery, countdown=delay)
+
+    def stop(self, timeout_s: float = 30.0) -> None:
+        self.queue.shutdown(consumers=len(self._threads))
+        for t in self._threads:
+            t.join(timeout=timeout_s)
 
 
 class Reconciler:
@@ -27,8 +81,6 @@ class Reconciler:
         self._thread = threading.Thread(target=self._loop, daemon=True, name="megovista-reconciler")
 
     def _loop(self) -> None:
-        from services.reconciler import reconcile
-
         while not self._stop.wait(self.interval_s):
             try:
                 reconcile(self.ctx)
@@ -44,14 +96,26 @@ class Reconciler:
         self._thread.join(timeout=5)
 
 
-def start_embedded(settings: ServiceSettings) -> tuple[ServiceContext, Reconciler]:
-    """Migrate the database, build the context, recover interrupted work, start the reconciler."""
-    from services.reconciler import reconcile
+class EmbeddedRuntime:
+    """The background parts of an embedded service: its workers and its reconciler."""
 
+    def __init__(self, workers: LocalWorkers, reconciler: Reconciler) -> None:
+        self.workers, self.reconciler = workers, reconciler
+
+    def stop(self) -> None:
+        self.reconciler.stop()
+        self.workers.stop()
+
+
+def start_embedded(settings: ServiceSettings) -> tuple[ServiceContext, EmbeddedRuntime]:
+    """Migrate the database, build the context, recover interrupted work, start the workers and
+    the reconciler. Stop with ``runtime.stop()`` then ``ctx.close()``."""
     Path(settings.work_dir).mkdir(parents=True, exist_ok=True)
     dbmod.upgrade(settings.database_url)
-    ctx = build_context(settings)
+    queue = LocalQueue()
+    ctx = build_context(settings, queue)
+    workers = LocalWorkers(ctx, queue, settings.embedded_workers).start()
     report = reconcile(ctx, startup=True)  # messages of a previous process died with it
     if report.stale or report.lost:
         log.info("embedded start-up resumed %s", report.to_dict())
-    return ctx, Reconciler(ctx, settings.reconcile_interval_s).start()
+    return ctx, EmbeddedRuntime(workers, Reconciler(ctx, settings.reconcile_interval_s).start())

@@ -6,10 +6,12 @@ Thin by design — fetch inputs, call the core stage, store, record:
 2. take the stage run's **lease** (a conditional update: ``queued``, or ``running`` with an
    expired lease -> ``running`` with a new lease token); a second message for the same run finds
    it leased and does nothing, so a stage never runs twice at once;
-3. compute the input hash (:func:`megovista_core.pipeline.input_hash`); when the store already
-   holds ``manifest.json`` under ``episodes/{id}/{stage}/{hash}/`` the artifacts are reused;
-4. otherwise download the recording (cached by content hash) and the dependencies' folders,
-   call :func:`megovista_core.pipeline.run_stage` under a heartbeat that renews the lease,
+3. build the stage's parameters and key with the plan (:meth:`megovista_core.plan.Plan.key`, the
+   same key ``megovista process`` computes: recording, parameters, user inputs — the episode's
+   uploaded ones and this worker's plug-ins — and the dependencies' keys); when the store
+   already holds ``manifest.json`` under ``episodes/{id}/{stage}/{hash}/`` the artifacts are reused;
+4. otherwise download the recording and the uploaded inputs (cached by content hash) and the
+   dependencies' folders, call :func:`megovista_core.stage.run_stage` under a heartbeat that renews the lease,
    writes progress and watches for cancellation, and upload the folder, manifest last;
 5. record the outcome (fenced by the lease token: a worker that lost its lease records nothing)
    and advance the DAG.
@@ -37,7 +39,7 @@ from sqlalchemy import select, update
 from sqlalchemy.exc import OperationalError
 
 from megovista_core.errors import InputError, QualityError, TransientError
-from megovista_core.pipeline import StageInputs, input_hash, run_stage
+from megovista_core.stage import StageInputs, StageSpec, run_stage
 from services import orchestrator
 from services.context import ServiceContext
 from services.models import (ACTIVE_STATES, CANCELED, FAILED, QUEUED, RUN_TERMINAL, RUNNING, SUCCEEDED,
@@ -173,14 +175,15 @@ def _record(ctx: ServiceContext, run_id: int, token: int, **values) -> bool:
         return r.rowcount == 1
 
 
-def fetch_recording(ctx: ServiceContext, key: str, sha256: str) -> Path:
-    """The recording as a local file, from the worker's cache (by content hash) or the store."""
-    cache = Path(ctx.settings.work_dir) / "recordings"
+def fetch_cached(ctx: ServiceContext, key: str, sha256: str, suffix: str) -> Path:
+    """An object (the recording, an uploaded input) as a local file, from the worker's cache
+    (by content hash) or the store."""
+    cache = Path(ctx.settings.work_dir) / "cache"
     cache.mkdir(parents=True, exist_ok=True)
-    path = cache / f"{sha256}.mcap"
+    path = cache / f"{sha256}{suffix}"
     size = ctx.store.size(key)
     if size is None:
-        raise InputError(f"the recording object {key} is missing from the store", topic=key)
+        raise InputError(f"the object {key} is missing from the store", topic=key)
     if path.exists() and path.stat().st_size == size:
         os.utime(path)
         return path
@@ -189,8 +192,29 @@ def fetch_recording(ctx: ServiceContext, key: str, sha256: str) -> Path:
     return path
 
 
+def _input_hashes(ctx: ServiceContext, spec: StageSpec, uploaded: dict) -> dict[str, str]:
+    """Content hashes of the user inputs ``spec`` declares that this episode or worker has."""
+    out = {}
+    for name in spec.input_names:
+        if name in uploaded:
+            out[name] = uploaded[name]["sha256"]
+        elif name in ctx.plugins:
+            out[name] = ctx.plugins[name].sha256
+    return out
+
+
+def _input_paths(ctx: ServiceContext, spec: StageSpec, uploaded: dict) -> dict[str, Path]:
+    out = {}
+    for name in spec.input_names:
+        if name in uploaded:
+            out[name] = fetch_cached(ctx, uploaded[name]["key"], uploaded[name]["sha256"], f".{name}")
+        elif name in ctx.plugins:
+            out[name] = ctx.plugins[name].path
+    return out
+
+
 def _prune_cache(cache: Path, max_bytes: int, keep: Path) -> None:
-    files = sorted((p for p in cache.glob("*.mcap") if p != keep), key=lambda p: p.stat().st_atime)
+    files = sorted((p for p in cache.iterdir() if p.is_file() and p != keep), key=lambda p: p.stat().st_atime)
     total = sum(p.stat().st_size for p in files) + keep.stat().st_size
     for p in files:
         if total <= max_bytes:
@@ -225,6 +249,7 @@ def execute_stage(ctx: ServiceContext, episode_id: str, stage: str, owner: str |
         dep_keys = {d: r.artifact_key for d, r in deps.items()}
         run_id, recording_key, sha = run.id, ep.recording_key, ep.sha256
         stage_params = (ep.params or {}).get(stage)
+        uploaded = dict(ep.inputs or {})
     token = _lease(ctx, run_id, owner)
     if token is None:
         if _give_up(ctx, run_id):
@@ -241,8 +266,10 @@ def execute_stage(ctx: ServiceContext, episode_id: str, stage: str, owner: str |
     t0 = time.perf_counter()
     scratch = None
     try:
+        spec = ctx.plan.specs[stage]
         params = ctx.plan.params(stage, stage_params)
-        key = input_hash(stage, params, sha, dep_hashes, {})
+        hashes = _input_hashes(ctx, spec, uploaded)
+        key = ctx.plan.key(stage, params, sha, dep_hashes, hashes)
         prefix = keys.artifact_prefix(episode_id, stage, key)
         _record(ctx, run_id, token, input_hash=key, artifact_key=prefix)
         if ctx.store.exists(keys.manifest_key(prefix)):
@@ -254,14 +281,15 @@ def execute_stage(ctx: ServiceContext, episode_id: str, stage: str, owner: str |
         scratch = orchestrator.scratch_dir(ctx, f"runs/{episode_id}-{stage}-{token}")
         with Heartbeat(ctx, run_id, token, episode_id) as hb:
             hb.progress(0.0, "fetching inputs")
-            recording = fetch_recording(ctx, recording_key, sha)
+            recording = fetch_cached(ctx, recording_key, sha, ".mcap")
+            user = _input_paths(ctx, spec, uploaded)
             dep_folders = {}
             for d, dkey in dep_keys.items():
                 dep_folders[d] = scratch / "deps" / d
                 ctx.store.download_folder(dkey, dep_folders[d])
             folder = scratch / "out" / key
-            result = run_stage(ctx.plan.specs[stage], params,
-                               StageInputs(recording, dep_folders, {}, {"recording": sha}),
+            result = run_stage(spec, params,
+                               StageInputs(recording, dep_folders, user, {"recording": sha, **hashes}),
                                folder, key, hb.progress)
             hb.beat()
             if hb.abort == "lost":

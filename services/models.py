@@ -86,6 +86,8 @@ class Episode(Base):
     recording_key: Mapped[str | None] = mapped_column(String(500), nullable=True)
     recording_summary: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    # user inputs sent before commit: name -> {"key", "sha256", "size_bytes"}
+    inputs: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     plan: Mapped[list[Any]] = mapped_column(JSON, default=list)
     duplicate_of: Mapped[str | None] = mapped_column(String(32), nullable=True)
     webhook_url: Mapped[str | None] = mapped_column(String(2000), nullable=True)

@@ -6,7 +6,7 @@ conditional ``pending -> queued`` update, so however many processes call :func:`
 reconciler (:mod:`services.reconciler`) re-sends what was lost. Messages are sent after the
 transaction that records them commits, so a worker always finds the state that sent it.
 
-Finishing follows the plan's publication rule (:mod:`services.graph`): with a ``qc`` stage,
+Finishing follows the plan's publication rule (:mod:`megovista_core.plan`): with a ``qc`` stage,
 the qc run's ``qc.json`` verdict decides between ``published`` and ``qc_failed``; without one,
 the last stage's success publishes. A publication is counted once: the final
 ``running -> published`` update is conditional, so a duplicate finisher changes nothing.
@@ -20,16 +20,18 @@ import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
 from megovista_core.errors import InputError
-from megovista_core.pipeline import MANIFEST, StageRun as CoreStageRun, StageSpec, publish_labels
+from megovista_core.params import merge_overrides
+from megovista_core.pipeline import publish_labels
+from megovista_core.plan import QC_STAGE, RULE_QC_VERDICT
+from megovista_core.stage import MANIFEST, StageRun as CoreStageRun
 from services import webhooks
 from services.context import ServiceContext
-from services.graph import QC_STAGE, RULE_QC_VERDICT
 from services.models import (ACTIVE_STATES, CANCELED, FAILED, PENDING, PUBLISHED, QC_FAILED, QUEUED,
                              SUCCEEDED, TERMINAL_STATES, Episode, Event, QcResult, StageRun,
                              new_id, utcnow)
@@ -214,7 +216,7 @@ def publish(ctx: ServiceContext, episode_id: str, allowed_from: tuple[str, ...])
             manifest = json.loads((folder / MANIFEST).read_text())
             core_runs[name] = CoreStageRun(name, input_hash, folder, True, manifest)
         out = Path(tmp) / "labels"
-        assemble_labels(ctx.plan.specs, core_runs, out)
+        publish_labels(ctx.plan, core_runs, out)
         ctx.store.delete_prefix(prefix)
         ctx.store.upload_folder(out, prefix)
     outbox = Outbox()
@@ -227,12 +229,6 @@ def publish(ctx: ServiceContext, episode_id: str, allowed_from: tuple[str, ...])
             outbox.webhooks.append(webhooks.enqueue(s, ep, PUBLISHED))
     outbox.flush(ctx)
     return PUBLISHED if moved else None
-
-
-def assemble_labels(specs: Mapping[str, StageSpec], runs: Mapping[str, CoreStageRun], out: Path) -> Path:
-    """The label folder (DESIGN 4.4) from local copies of the stages' artifacts, by the
-    plan's own specs (the registry's, or ``ServiceSettings.graph``'s)."""
-    return publish_labels(runs, out, graph=specs)
 
 
 def _scratch(ctx: ServiceContext) -> Path:
@@ -302,12 +298,13 @@ def restart(ctx: ServiceContext, episode_id: str, from_stage: str | None = None,
                              field="from_stage")
         again = set(ctx.plan.descendants(from_stage))
         if params:
-            ctx.plan.check_params(params)
+            merged = merge_overrides(ep.params or {}, params)
+            ctx.plan.check_params(merged)
             outside = sorted(set(params) - again)
             if outside:
                 raise InputError(f"params for {', '.join(outside)} would change stages that are not "
                                  f"re-run from {from_stage}", field="params")
-            ep.params = {**(ep.params or {}), **params}
+            ep.params = merged
         for name in ctx.plan.stages:
             run = runs.get(name)
             if run is None:

@@ -35,6 +35,10 @@ class ServiceSettings:
         graph: ``module:ATTR`` naming a ``{name: StageSpec}`` mapping to use instead of the
             core registry (alternative graphs, plug-in stages).
         allow_ungated_publish: allow a plan without ``qc`` while a ``qc`` stage is registered.
+        plugins: plug-in inputs of this process as ``(name, path)`` pairs — the official MANO
+            folder (``mano_dir``), a FoundationStereo export (``stereo_onnx``), an ego-aware
+            detector (``hand_detector_onnx``); ``MEGOVISTA_PLUGINS=mano_dir=/models/mano,...``.
+            Hashed by content into the stages' keys and recorded in their manifests.
         lease_ttl_s: a stage run's lease lasts this long without a heartbeat.
         heartbeat_s: period of the running task's heartbeat (lease renewal, progress, cancel).
         reconcile_interval_s: period of the reconciler (beat).
@@ -63,6 +67,7 @@ class ServiceSettings:
     stages: tuple[str, ...] | None = None
     graph: str | None = None
     allow_ungated_publish: bool = False
+    plugins: tuple[tuple[str, str], ...] = ()
     lease_ttl_s: float = 120.0
     heartbeat_s: float = 15.0
     reconcile_interval_s: float = 30.0
@@ -128,10 +133,12 @@ class ServiceSettings:
         """The ``MEGOVISTA_*`` variables that rebuild these settings in another process."""
         out: dict[str, str] = {}
         for f in fields(self):
-            v = getattr(self, f.name)
+            name, v = f.name, getattr(self, f.name)
             if v is None:
                 continue
-            if isinstance(v, tuple):
+            if name == "plugins":
+                v = ",".join(f"{k}={path}" for k, path in v)
+            elif isinstance(v, tuple):
                 v = ",".join(v)
             elif isinstance(v, bool):
                 v = "true" if v else "false"
@@ -139,9 +146,26 @@ class ServiceSettings:
         return out
 
 
+def parse_plugins(items: list[str] | tuple[str, ...]) -> tuple[tuple[str, str], ...]:
+    """``["mano_dir=/models/mano", ...]`` as ``(name, path)`` pairs.
+
+    Raises:
+        InputError: an item without ``=``.
+    """
+    out = []
+    for item in items:
+        name, sep, path = item.partition("=")
+        if not sep or not name.strip() or not path.strip():
+            raise InputError(f"a plug-in is NAME=PATH, got {item!r}", field="plugins")
+        out.append((name.strip(), path.strip()))
+    return tuple(out)
+
+
 def _parse(name: str, raw: str, default: Any) -> Any:
     if name == "stages":
         return tuple(s.strip() for s in raw.split(",") if s.strip())
+    if name == "plugins":
+        return parse_plugins([s for s in raw.split(",") if s.strip()])
     if name == "work_dir":
         return Path(raw)
     if isinstance(default, bool):

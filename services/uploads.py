@@ -1,11 +1,14 @@
 """Uploads like NodeODM and Aria MPS do them: init -> parts (any order, re-sent parts
-overwrite) -> commit (size and sha256 verified, MCAP validated before queueing, duplicates
-not processed twice).
+overwrite) -> optional user inputs (external detections, ``PUT .../inputs/{name}``) -> commit
+(size and sha256 verified, the MCAP validated, then each user input against it, the stage
+parameters checked — all before queueing; duplicates not processed twice).
 
 A retried init with the same idempotency key returns the same episode. A commit with a
 missing part or a size/hash mismatch leaves the upload open (re-send the part, commit again);
 a file that is not a valid recording fails the episode at commit with the validator's message
-(topic, field, rule). A committed file whose sha256 and stage parameters equal those of an episode
+(topic, field, rule); a user input that does not fit the recording (detections of other frames,
+a garbage line) is refused at commit with the upload left open, so a corrected input can be sent.
+A committed file whose sha256, stage parameters, user inputs and plan equal those of an episode
 of the same project that has not failed or been canceled is not processed again: the new
 episode becomes a pointer (``duplicate_of``) to the first. (Across projects nothing is shared,
 so a key cannot learn what another project uploaded.)
@@ -65,7 +68,7 @@ def create_episode(ctx: ServiceContext, project: str, key_id: str | None, req: N
         raise InputError(f"size_bytes must be in 1..{ctx.settings.max_upload_bytes}", field="size_bytes")
     if req.webhook_url is not None and not re.match(r"^https?://", req.webhook_url):
         raise InputError("webhook_url must be an http(s) URL", field="webhook_url")
-    ctx.plan.check_params(req.params or {})
+    ctx.plan.check_params(req.params or {})  # 422 naming the field, before anything is stored
     if req.idempotency_key:
         with ctx.db.session() as s:
             ep = s.scalar(select(Episode).where(Episode.project == project,
@@ -136,6 +139,69 @@ def put_part(ctx: ServiceContext, ep: Episode, number: int, chunks: Iterable[byt
     return part
 
 
+def put_input(ctx: ServiceContext, ep: Episode, name: str, chunks: Iterable[bytes],
+              sha256: str | None = None) -> dict[str, Any]:
+    """Store the user input ``name`` (a re-sent input replaces the old one); it is checked
+    against the recording at commit.
+
+    Raises:
+        InputError: no stage of the plan reads an uploaded input of that name, too large, empty,
+            or its sha256 differs from ``sha256``.
+    """
+    _require_uploading(ep)
+    known = ctx.plan.user_inputs(source="upload")
+    if name not in known:
+        raise InputError(f"no stage of the plan reads an uploaded input {name!r}; inputs: "
+                         f"{', '.join(known) or 'none'}", field="name")
+    want = _check_sha(sha256, "X-Sha256")
+    h = hashlib.sha256()
+    size = 0
+    with tempfile.SpooledTemporaryFile(max_size=16 << 20, dir=_tmp(ctx)) as f:
+        for chunk in chunks:
+            size += len(chunk)
+            if size > ctx.settings.max_part_bytes:
+                raise InputError(f"input larger than {ctx.settings.max_part_bytes} bytes", field=name,
+                                 rule="max_part_bytes")
+            h.update(chunk)
+            f.write(chunk)
+        if size == 0:
+            raise InputError(f"empty input {name}", field=name)
+        digest = h.hexdigest()
+        if want and want != digest:
+            raise InputError(f"input {name} arrived with sha256 {digest}, the client sent {want}",
+                             field="X-Sha256", rule="hash must match")
+        f.seek(0)
+        key = keys.input_key(ep.id, name)
+        ctx.store.put_stream(key, f)  # type: ignore[arg-type]
+    entry = {"key": key, "sha256": digest, "size_bytes": size}
+    with ctx.db.session() as s:
+        e = s.get(Episode, ep.id)
+        e.inputs = {**(e.inputs or {}), name: entry}
+        record_event(s, e, "input", detail={"name": name, "sha256": digest, "size_bytes": size})
+    return {"name": name, **entry}
+
+
+def _check_inputs(ctx: ServiceContext, ep: Episode, recording: Path, tmp: Path) -> None:
+    """Each uploaded input against the recording (its declared check), and the parameters."""
+    known = ctx.plan.user_inputs(source="upload")
+    for name, entry in (ep.inputs or {}).items():
+        path = tmp / f"input-{name}"
+        ctx.store.get_file(entry["key"], path)
+        known[name].validate(path, recording)
+    ctx.plan.check_params(ep.params or {})
+
+
+def _input_digests(ep: Episode) -> dict[str, str]:
+    return {k: v.get("sha256") for k, v in (ep.inputs or {}).items()}
+
+
+def _same_work(a: Episode, b: Episode) -> bool:
+    """Would ``a`` and ``b`` (same file) compute the same labels under the same gate: equal
+    parameters, user inputs and plan?"""
+    return ((a.params or {}) == (b.params or {}) and _input_digests(a) == _input_digests(b)
+            and list(a.plan or []) == list(b.plan or []))
+
+
 def list_parts(ctx: ServiceContext, episode_id: str) -> list[UploadPart]:
     with ctx.db.session() as s:
         return list(s.scalars(select(UploadPart).where(UploadPart.episode_id == episode_id)
@@ -157,8 +223,9 @@ def commit(ctx: ServiceContext, ep: Episode, size_bytes: int | None = None,
         episode (the new one then points at it and nothing is queued).
 
     Raises:
-        InputError: missing parts, size or hash mismatch (the upload stays open), or an
-            invalid recording (the episode fails, ``last_error`` names the rule).
+        InputError: missing parts, size or hash mismatch, a user input that does not fit the
+            recording, bad parameters (the upload stays open), or an invalid recording (the
+            episode fails, ``last_error`` names the rule).
         Conflict: the episode is not uploading.
     """
     if ep.state != UPLOADING:
@@ -200,12 +267,13 @@ def commit(ctx: ServiceContext, ep: Episode, size_bytes: int | None = None,
                     **{k: getattr(e, k) for k in ("topic", "field", "rule") if getattr(e, k, None)}})
             ctx.store.delete_prefix(keys.parts_prefix(ep.id))
             raise
+        _check_inputs(ctx, ep, path, Path(tmp))  # a bad input leaves the upload open
         with ctx.db.session() as s:
             candidates = s.scalars(select(Episode).where(
                 Episode.project == ep.project, Episode.sha256 == digest, Episode.id != ep.id,
                 Episode.duplicate_of.is_(None), Episode.state.notin_((FAILED, CANCELED, UPLOADING)))
                 .order_by(Episode.created_at))
-            original = next((c for c in candidates if (c.params or {}) == (ep.params or {})), None)
+            original = next((c for c in candidates if _same_work(c, ep)), None)
         if original is None:
             ctx.store.put_file(keys.recording_key(ep.id), path)
     now = utcnow()

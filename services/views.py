@@ -68,6 +68,8 @@ def episode_view(ctx: ServiceContext, s: Session, ep: Episode, full: bool = True
         "committed_at": iso(ep.committed_at), "started_at": iso(ep.started_at),
         "finished_at": iso(ep.finished_at), "published_at": iso(ep.published_at),
         "publish_count": ep.publish_count, "last_error": ep.last_error, "plan": ep.plan,
+        "inputs": {k: {"sha256": v.get("sha256"), "size_bytes": v.get("size_bytes")}
+                   for k, v in (ep.inputs or {}).items()},
     }
     if not full:
         return out

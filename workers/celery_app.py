@@ -1,95 +1,21 @@
-"""The Celery application (Redis broker) and the dispatcher that sends to it.
+"""The fleet's Celery application: :func:`services.broker.celery_app` plus the tasks that
+consume its queues (one per stage of the plan, and ``control`` for the reconciler and webhooks).
 
-Reliability settings (DESIGN 7): ``acks_late`` (a message is acknowledged after its task
-returns), ``reject_on_worker_lost`` (a task whose worker process died goes back to the queue),
-prefetch 1 (a worker holds one message at a time, so long stages do not hide work from idle
-workers), a Redis visibility timeout above the longest stage. The database stays the source
-of truth: messages carry ids only, and a lease in ``stage_runs`` stops double runs when a
-message is delivered twice. One queue per stage (``ingest``, ``head``, ``detect``, ``depth``,
-``mano``, ``qc``, and whatever stage joins the core's registry) plus ``control`` for the
-reconciler and webhooks, so each fleet scales on its own queue's depth.
+This package is the fleet's composition root: it imports the service, never the reverse.
 """
 
 from __future__ import annotations
 
 from celery import Celery
-from kombu import Queue
 
-from services.dispatch import CONTROL_QUEUE
-from services.graph import Plan
+from megovista_core.plan import Plan
+from services.broker import celery_app
 from services.settings import ServiceSettings
-
-RECONCILE_TASK = "megovista.reconcile"
-WEBHOOK_TASK = "megovista.webhook"
-
-
-def stage_task_name(stage: str) -> str:
-    return f"megovista.stage.{stage}"
+from workers.tasks import register_tasks
 
 
 def make_celery(settings: ServiceSettings, plan: Plan) -> Celery:
-    """The Celery app for ``settings`` with a task and a queue per stage of ``plan``."""
-    if not settings.broker_url:
-        raise ValueError("a Celery app needs a broker_url (embedded mode runs in-process)")
-    app = Celery("megovista", broker=settings.broker_url, set_as_current=False)
-    queues = [Queue(n, routing_key=n) for n in plan.stages] + [Queue(CONTROL_QUEUE, routing_key=CONTROL_QUEUE)]
-    app.conf.update(
-        task_acks_late=True,
-        task_reject_on_worker_lost=True,
-        worker_prefetch_multiplier=1,
-        task_ignore_result=True,
-        task_serializer="json", accept_content=["json"], result_serializer="json",
-        task_queues=queues,
-        task_default_queue=CONTROL_QUEUE,
-        task_routes={**{stage_task_name(n): {"queue": n, "routing_key": n} for n in plan.stages},
-                     RECONCILE_TASK: {"queue": CONTROL_QUEUE}, WEBHOOK_TASK: {"queue": CONTROL_QUEUE}},
-        broker_transport_options={"visibility_timeout": settings.visibility_timeout_s,
-                                  "global_keyprefix": settings.redis_key_prefix},
-        broker_connection_retry_on_startup=True,
-        worker_cancel_long_running_tasks_on_connection_loss=True,
-        worker_send_task_events=False,
-        worker_hijack_root_logger=False,
-        beat_schedule={"reconcile": {"task": RECONCILE_TASK, "schedule": settings.reconcile_interval_s,
-                                     "options": {"queue": CONTROL_QUEUE,
-                                                 "expires": max(1.0, settings.reconcile_interval_s)}}},
-        timezone="UTC", enable_utc=True,
-    )
-    app.megovista_settings = settings  # type: ignore[attr-defined]
-    app.megovista_plan = plan  # type: ignore[attr-defined]
-    from workers.tasks import register_tasks
-
+    """The worker's (and beat's) Celery app for ``settings`` with a task per stage of ``plan``."""
+    app = celery_app(settings, plan)
     register_tasks(app, settings, plan)
     return app
-
-
-class CeleryDispatcher:
-    """Sends stage, webhook and control messages to the broker."""
-
-    def __init__(self, app: Celery, settings: ServiceSettings, plan: Plan) -> None:
-        self.app, self.settings, self.plan = app, settings, plan
-        self._redis = None
-
-    def send_stage(self, episode_id: str, stage: str, message_id: str, countdown: float = 0.0) -> None:
-        self.app.send_task(stage_task_name(stage), args=[episode_id], queue=stage, routing_key=stage,
-                           task_id=message_id or None, countdown=countdown or None)
-
-    def send_webhook(self, delivery_id: int, countdown: float = 0.0) -> None:
-        self.app.send_task(WEBHOOK_TASK, args=[delivery_id], queue=CONTROL_QUEUE, countdown=countdown or None)
-
-    def revoke(self, message_ids: list[str]) -> None:
-        self.app.control.revoke(message_ids)
-
-    def _client(self):
-        if self._redis is None:
-            import redis
-
-            self._redis = redis.Redis.from_url(self.settings.broker_url, socket_timeout=5)
-        return self._redis
-
-    def queue_depths(self) -> dict[str, int]:
-        r = self._client()
-        p = self.settings.redis_key_prefix
-        return {q: int(r.llen(p + q)) for q in list(self.plan.stages) + [CONTROL_QUEUE]}
-
-    def ping(self) -> None:
-        self._client().ping()

@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 from megovista_core.camera.kannala_brandt import KannalaBrandt
 from megovista_core.geometry.so3 import so3_exp
+from megovista_core.params import Params
 
 Array = NDArray[np.float64]
 
@@ -116,8 +117,8 @@ class PerspectiveView:
         return cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
-@dataclass(frozen=True)
-class ViewLayout:
+@dataclass(frozen=True, kw_only=True)
+class ViewLayout(Params):
     """Where the virtual views look.
 
     Attributes:

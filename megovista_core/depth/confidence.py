@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from megovista_core.params import Params
 
 F32 = np.float32
 
@@ -39,8 +40,8 @@ class MatchResult:
     confidence: NDArray[np.float32]
 
 
-@dataclass(frozen=True)
-class ConfidenceParams:
+@dataclass(frozen=True, kw_only=True)
+class ConfidenceParams(Params):
     """Per-pixel confidence terms.
 
     Attributes:

@@ -16,10 +16,11 @@ from megovista_core.depth.matchers import OnnxParams, SgbmParams, StereoMatcher,
 from megovista_core.depth.point import PointParams
 from megovista_core.depth.rectify import RectifyParams, RigRectification, rig_rectification
 from megovista_core.errors import InputError
+from megovista_core.params import Params
 
 
-@dataclass(frozen=True)
-class RoiParams:
+@dataclass(frozen=True, kw_only=True)
+class RoiParams(Params):
     """Region-of-interest depth around hand boxes.
 
     Attributes:
@@ -46,8 +47,8 @@ class RoiParams:
     pairs: str = "all"
 
 
-@dataclass(frozen=True)
-class DenseParams:
+@dataclass(frozen=True, kw_only=True)
+class DenseParams(Params):
     """Dense keyframe depth.
 
     Attributes:
@@ -59,8 +60,8 @@ class DenseParams:
     range_min_m: float = 0.2
 
 
-@dataclass(frozen=True)
-class DepthParams:
+@dataclass(frozen=True, kw_only=True)
+class DepthParams(Params):
     """Parameters of the depth stage.
 
     Attributes:
@@ -89,19 +90,20 @@ class DepthParams:
 
     def validate(self) -> None:
         if self.matcher not in ("auto", "sgbm", "onnx"):
-            raise InputError(f"unknown stereo matcher {self.matcher!r}", field="depth.matcher",
+            raise InputError(f"unknown stereo matcher {self.matcher!r}", field="matcher",
                              rule="auto, sgbm or onnx")
         if self.keyframe_interval_s <= 0:
-            raise InputError("keyframe_interval_s must be positive", field="depth.keyframe_interval_s")
+            raise InputError("keyframe_interval_s must be positive", field="keyframe_interval_s")
         if not self.roi.focal_scales:
-            raise InputError("roi.focal_scales needs at least one scale", field="depth.roi.focal_scales")
+            raise InputError("roi.focal_scales needs at least one scale", field="roi.focal_scales")
         if self.roi.pairs not in ("all", "best"):
-            raise InputError("roi.pairs must be all or best", field="depth.roi.pairs")
+            raise InputError("roi.pairs must be all or best", field="roi.pairs")
         if not 0 < self.roi.range_min_m < self.roi.range_max_m:
-            raise InputError("need 0 < roi.range_min_m < roi.range_max_m", field="depth.roi")
+            raise InputError("need 0 < roi.range_min_m < roi.range_max_m", field="roi")
 
     def rectify_params(self, focal_scale: float) -> RectifyParams:
-        return RectifyParams(focal_scale, self.half_fov_deg, self.half_fov_deg, self.max_theta_deg)
+        return RectifyParams(focal_scale=focal_scale, half_fov_x_deg=self.half_fov_deg,
+                             half_fov_y_deg=self.half_fov_deg, max_theta_deg=self.max_theta_deg)
 
 
 class DepthRig:
@@ -117,7 +119,6 @@ class DepthRig:
     def __init__(self, calibration: RigCalibration, params: DepthParams | None = None,
                  onnx_path: str | Path | None = None, matcher: StereoMatcher | None = None) -> None:
         params = params or DepthParams()
-        params.validate()
         self.calibration = calibration
         self.params = params
         self.partners = [n for n in ("left", "right") if n in calibration.cameras]

@@ -20,12 +20,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from megovista_core.params import Params
 
 F32 = np.float32
 
 
-@dataclass(frozen=True)
-class FusionParams:
+@dataclass(frozen=True, kw_only=True)
+class FusionParams(Params):
     """Arbitration of the two pairs and the validity threshold.
 
     Attributes:

@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 from megovista_core.depth.confidence import ConfidenceParams, MatchResult, post_process, to_gray
 from megovista_core.errors import InputError
+from megovista_core.params import Params
 
 F32 = np.float32
 
@@ -60,8 +61,8 @@ class StereoMatcher(abc.ABC):
         """
 
 
-@dataclass(frozen=True)
-class SgbmParams:
+@dataclass(frozen=True, kw_only=True)
+class SgbmParams(Params):
     """OpenCV semi-global block matching.
 
     Attributes:
@@ -158,8 +159,8 @@ class SgbmMatcher(StereoMatcher):
 
 
 # ---------------------------------------------------------------------------- ONNX
-@dataclass(frozen=True)
-class OnnxParams:
+@dataclass(frozen=True, kw_only=True)
+class OnnxParams(Params):
     """A FoundationStereo-style ONNX export: two (1, 3, H, W) float inputs, disparity out.
 
     Normalisation is done here, outside the graph: ``x = (pixel·scale − mean) / std`` per

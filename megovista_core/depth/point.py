@@ -18,10 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from megovista_core.params import Params
 
 
-@dataclass(frozen=True)
-class PointParams:
+@dataclass(frozen=True, kw_only=True)
+class PointParams(Params):
     """The wrist estimate.
 
     Attributes:

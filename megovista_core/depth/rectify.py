@@ -35,14 +35,15 @@ from numpy.typing import NDArray
 from megovista_core.camera.kannala_brandt import KannalaBrandt
 from megovista_core.camera.rig import RigCalibration
 from megovista_core.errors import InputError
+from megovista_core.params import Params
 
 Array = NDArray[np.float64]
 
 REFERENCE = "mid"
 
 
-@dataclass(frozen=True)
-class RectifyParams:
+@dataclass(frozen=True, kw_only=True)
+class RectifyParams(Params):
     """How the virtual pinhole planes are sized.
 
     Attributes:
@@ -230,7 +231,6 @@ class RectifiedPair:
     """
 
     def __init__(self, calib: RigCalibration, partner: str, params: RectifyParams) -> None:
-        params.validate()
         if partner not in calib.cameras or partner == REFERENCE:
             raise InputError(f"rig has no {partner} camera for stereo", field=f"cameras.{partner}",
                              rule="a stereo pair needs mid and a side camera")

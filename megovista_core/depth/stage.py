@@ -29,14 +29,44 @@ from megovista_core.depth.config import DepthParams, DepthRig
 from megovista_core.depth.dense import dense_depth
 from megovista_core.depth.roi import RoiDepth, RoiRequest, roi_depth
 from megovista_core.detect.detections import TRACKS_FILE, read_tracks, tracks_by_timestamp
-from megovista_core.errors import QualityError
-from megovista_core.pipeline import StageInputs, StageResult, StageSpec, register
+from megovista_core.errors import InputError, QualityError
+from megovista_core.labels.npz import save_npz
 from megovista_core.progress import Progress
 from megovista_core.recording.reader import Recording
+from megovista_core.stage import StageInputs, StageResult, StageSpec, UserInput, register
 
 HANDS_FILE = "hands.csv"
 KEYFRAMES_DIR = "keyframes"
 HANDS_HEADER = ["timestamp", "track", "u", "v", "range_m", "confidence", "valid_fraction"]
+
+
+def read_wrist_ranges(path: str | Path) -> dict[tuple[int, int], tuple[float, float]]:
+    """Read ``hands.csv``: (timestamp_ns, track) -> (range_m, confidence ≤ 1).
+
+    Rows with a non-finite or non-positive range or confidence are skipped.
+
+    Raises:
+        InputError: a malformed file (line named).
+    """
+    p = Path(path)
+    out: dict[tuple[int, int], tuple[float, float]] = {}
+    with open(p, newline="") as f:
+        rows = csv.reader(f)
+        header = [h.strip() for h in next(rows, [])]
+        if header != HANDS_HEADER:
+            raise InputError(f"{p}: header must be {','.join(HANDS_HEADER)}", topic=str(p),
+                             field="header", rule="depth/hands.csv (DESIGN 4.4)")
+        for lineno, row in enumerate(rows, 2):
+            if not row:
+                continue
+            try:
+                ts, tr, r, c = int(row[0]), int(row[1]), float(row[4]), float(row[5])
+            except (ValueError, IndexError):
+                raise InputError(f"{p}:{lineno}: malformed row", topic=str(p),
+                                 rule="depth/hands.csv (DESIGN 4.4)") from None
+            if math.isfinite(r) and r > 0 and math.isfinite(c) and c > 0:
+                out[(ts, tr)] = (r, min(c, 1.0))
+    return out
 
 
 def keyframe_indices(timestamps_ns: np.ndarray, interval_s: float) -> list[int]:
@@ -122,10 +152,9 @@ def run(params: DepthParams, inputs: StageInputs, workdir: Path, progress: Progr
                     t0 = time.perf_counter()
                     dd = dense_depth(images, rig)
                     dense_ms.append(1e3 * (time.perf_counter() - t0))
-                    np.savez_compressed(kf_dir / f"{frame.sequence}.npz",
-                                        range=dd.range.astype(np.float16),
-                                        confidence=dd.confidence_u8(),
-                                        timestamp_ns=np.int64(ts))
+                    save_npz(kf_dir / f"{frame.sequence}.npz", compressed=True,
+                                             range=dd.range.astype(np.float16),
+                                             confidence=dd.confidence_u8(), timestamp_ns=np.int64(ts))
                 progress((frame.sequence + 1) / n, f"frame {frame.sequence + 1}/{n}")
     files = [HANDS_FILE] + [f"{KEYFRAMES_DIR}/{p.name}" for p in sorted(kf_dir.iterdir())]
     summary = {
@@ -138,6 +167,10 @@ def run(params: DepthParams, inputs: StageInputs, workdir: Path, progress: Progr
     return StageResult(files, summary)
 
 
-SPEC = register(StageSpec("depth", ("ingest", "detect"), run, DepthParams,
-                          user_inputs=("stereo_onnx",),
-                          publishes=(("hands.csv", "depth/hands.csv"), ("keyframes", "depth/keyframes"))))
+STEREO_ONNX = UserInput(name="stereo_onnx", kind="file", source="plugin",
+                        help="a FoundationStereo ONNX export (the onnx matcher; default SGBM)")
+
+SPEC = register(StageSpec(
+    name="depth", deps=("ingest", "detect"), run=run, params_type=DepthParams, inputs=(STEREO_ONNX,),
+    reads=(("detect", TRACKS_FILE),), writes=(HANDS_FILE, KEYFRAMES_DIR),
+    publishes=((HANDS_FILE, "depth/hands.csv"), (KEYFRAMES_DIR, "depth/keyframes"))))

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol, Sequence
+from typing import Literal, Protocol, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,8 +27,8 @@ from megovista_core.detect.detections import FrameDetections, HandDetection, rea
 from megovista_core.detect.mediapipe_backend import MediaPipeParams
 from megovista_core.detect.onnx_backend import OnnxDetectorParams
 from megovista_core.errors import InputError
+from megovista_core.params import Params
 
-BACKENDS = ("auto", "replay", "mediapipe", "onnx")
 
 
 class DetectionBackend(Protocol):
@@ -74,21 +74,18 @@ class ReplayDetector:
         pass
 
 
-@dataclass(frozen=True)
-class BackendParams:
+@dataclass(frozen=True, kw_only=True)
+class BackendParams(Params):
     """Which backend and its settings.
 
     Attributes:
         backend: ``auto`` (replay when the user gave detections, else mediapipe), ``replay``,
-            ``mediapipe`` or ``onnx``.
-        onnx_model: path of the ego-aware detector for ``onnx`` (or the user input
-            ``hand_detector_onnx``).
+            ``mediapipe`` or ``onnx`` (the model is the user input ``hand_detector_onnx``).
         mediapipe: MediaPipe settings.
         onnx: ONNX settings.
     """
 
-    backend: str = "auto"
-    onnx_model: str | None = None
+    backend: Literal["auto", "replay", "mediapipe", "onnx"] = "auto"
     mediapipe: MediaPipeParams = field(default_factory=MediaPipeParams)
     onnx: OnnxDetectorParams = field(default_factory=OnnxDetectorParams)
 
@@ -97,18 +94,16 @@ def resolve_backend(params: BackendParams, user: dict[str, Path]) -> str:
     """The backend that ``auto`` stands for, checked against what the user supplied.
 
     Raises:
-        InputError: an unknown backend, replay without detections, onnx without a model.
+        InputError: replay without detections, onnx without a model.
     """
-    if params.backend not in BACKENDS:
-        raise InputError(f"unknown detection backend {params.backend!r}; one of {', '.join(BACKENDS)}",
-                         field="backend")
     kind = params.backend
     if kind == "auto":
         kind = "replay" if user.get("detections") is not None else "mediapipe"
     if kind == "replay" and user.get("detections") is None:
         raise InputError("the replay backend needs a detections file (--detections)", field="detections")
-    if kind == "onnx" and params.onnx_model is None and user.get("hand_detector_onnx") is None:
-        raise InputError("the onnx backend needs a model path (onnx_model)", field="onnx_model")
+    if kind == "onnx" and user.get("hand_detector_onnx") is None:
+        raise InputError("the onnx backend needs the detector as the user input hand_detector_onnx "
+                         "(--hand-detector-onnx, or the worker plug-in setting)", field="hand_detector_onnx")
     return kind
 
 
@@ -128,12 +123,12 @@ def make_backend(params: BackendParams, model: KannalaBrandt, frame_timestamps_n
     if kind == "onnx":
         from megovista_core.detect.onnx_backend import OnnxDetector
 
-        path = params.onnx_model or user["hand_detector_onnx"]
+        path = user["hand_detector_onnx"]
         return OnnxDetector(path, model, params.onnx)
     from megovista_core.detect.mediapipe_backend import MediaPipeDetector
 
     return MediaPipeDetector(model, params.mediapipe)
 
 
-__all__ = ["BACKENDS", "BackendParams", "DetectionBackend", "ReplayDetector", "make_backend",
+__all__ = ["BackendParams", "DetectionBackend", "ReplayDetector", "make_backend",
            "resolve_backend"]

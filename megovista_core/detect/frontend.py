@@ -21,10 +21,11 @@ from megovista_core.detect.ownership import (OnnxOwnershipClassifier, OwnershipP
                                             compute_cues, wearer_log_odds)
 from megovista_core.detect.track_finalize import TrackResult, finalize
 from megovista_core.detect.tracker import DetectionFeatures, TrackerParams, associate
+from megovista_core.params import Params
 
 
-@dataclass(frozen=True)
-class FrontendParams:
+@dataclass(frozen=True, kw_only=True)
+class FrontendParams(Params):
     """Ownership and tracking settings.
 
     Attributes:

@@ -30,12 +30,13 @@ from megovista_core.camera.kannala_brandt import KannalaBrandt
 from megovista_core.camera.views import PerspectiveView, ViewLayout, lower_field_views
 from megovista_core.detect.detections import HandDetection
 from megovista_core.geometry.boxes import keypoint_box
+from megovista_core.params import Params
 
 Array = NDArray[np.float64]
 
 
-@dataclass(frozen=True)
-class MediaPipeParams:
+@dataclass(frozen=True, kw_only=True)
+class MediaPipeParams(Params):
     """Settings of the MediaPipe backend.
 
     Attributes:

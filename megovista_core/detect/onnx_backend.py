@@ -33,14 +33,15 @@ from megovista_core.detect.detections import NUM_KEYPOINTS, HandDetection
 from megovista_core.detect.mediapipe_backend import MediaPipeParams, PerspectiveLandmarker
 from megovista_core.errors import InputError
 from megovista_core.geometry.boxes import keypoint_box
+from megovista_core.params import Params
 
 REQUIRED_OUTPUTS = ("boxes", "scores", "wearer", "right")
 CONTRACT = ("input float32 (1,3,H,W) RGB in [0,1]; outputs boxes (N,4) u0,v0,u1,v1 input px, "
             "scores (N,), wearer (N,), right (N,), optional keypoints (N,21,3)")
 
 
-@dataclass(frozen=True)
-class OnnxDetectorParams:
+@dataclass(frozen=True, kw_only=True)
+class OnnxDetectorParams(Params):
     """Settings of the ONNX backend.
 
     Attributes:

@@ -44,6 +44,7 @@ from megovista_core.mano.fit import RELAXED_DEG
 from megovista_core.mano.lifting import lift_hand_pose
 from megovista_core.mano.palm_pose import PALM_JOINTS, palm_poses
 from megovista_core.mano.skeleton import rest_hand
+from megovista_core.params import Params
 
 Array = NDArray[np.float64]
 # (frame index, detection) -> (wrist range m, confidence in (0, 1]) or None.
@@ -51,8 +52,8 @@ WristRangeProvider = Callable[[int, HandDetection], "tuple[float, float] | None"
 CUE_NAMES = ("range_m", "down", "forearm_cos", "elbow_gap_m", "detector_logit", "size_px")
 
 
-@dataclass(frozen=True)
-class OwnershipParams:
+@dataclass(frozen=True, kw_only=True)
+class OwnershipParams(Params):
     """Weights and geometry of the wearer score (log-odds units).
 
     Attributes:

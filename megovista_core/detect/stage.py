@@ -17,14 +17,33 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from megovista_core.detect.backends import BackendParams, make_backend, resolve_backend
-from megovista_core.detect.detections import TRACKS_FILE, FrameDetections, write_frames
+from megovista_core.detect.detections import TRACKS_FILE, FrameDetections, read_detections, write_frames
 from megovista_core.detect.frontend import FrontendParams, track_and_assign
-from megovista_core.pipeline import StageInputs, StageResult, StageSpec, register
+from megovista_core.params import Params
 from megovista_core.progress import Progress
+from megovista_core.stage import StageInputs, StageResult, StageSpec, UserInput, register
 
 
-@dataclass(frozen=True)
-class DetectParams:
+def check_detections(path: Path, recording: Path) -> None:
+    """An external detections file (DESIGN 4.2) against the recording's MID frames.
+
+    Raises:
+        InputError: naming the line and field that is wrong.
+    """
+    from megovista_core.recording.reader import Recording
+
+    with Recording(recording) as rec:
+        read_detections(path, rec.frame_timestamps_ns)
+
+
+DETECTIONS = UserInput(name="detections", kind="file", source="upload", check=check_detections,
+                       help="external hand detections (DESIGN 4.2, JSON Lines, one line per MID frame)")
+HAND_DETECTOR_ONNX = UserInput(name="hand_detector_onnx", kind="file", source="plugin",
+                               help="an ego-aware hand detector (ONNX) for the onnx backend")
+
+
+@dataclass(frozen=True, kw_only=True)
+class DetectParams(Params):
     """Parameters of the detect stage.
 
     Attributes:
@@ -101,5 +120,9 @@ def run(params: DetectParams, inputs: StageInputs, workdir: Path, progress: Prog
     return StageResult([TRACKS_FILE], summary)
 
 
-SPEC = register(StageSpec("detect", ("ingest",), run, DetectParams, user_inputs=("detections",),
-                          publishes=((TRACKS_FILE, "hands/tracks.jsonl"),)))
+SPEC = register(StageSpec(
+    name="detect", deps=("ingest",), run=run, params_type=DetectParams,
+    inputs=(DETECTIONS, HAND_DETECTOR_ONNX), writes=(TRACKS_FILE,),
+    publishes=((TRACKS_FILE, "hands/tracks.jsonl"),),
+    presets={"replay": {"backend": {"backend": "replay"}}, "mediapipe": {"backend": {"backend": "mediapipe"}},
+             "onnx": {"backend": {"backend": "onnx"}}}))

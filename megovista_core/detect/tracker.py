@@ -22,12 +22,13 @@ from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
 from megovista_core.detect.detections import FrameDetections, HandDetection
+from megovista_core.params import Params
 
 Array = NDArray[np.float64]
 
 
-@dataclass(frozen=True)
-class TrackerParams:
+@dataclass(frozen=True, kw_only=True)
+class TrackerParams(Params):
     """Settings of the tracker.
 
     Attributes:

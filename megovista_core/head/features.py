@@ -14,10 +14,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from megovista_core.camera.kannala_brandt import KannalaBrandt
+from megovista_core.params import Params
 
 
-@dataclass(frozen=True)
-class FeatureParams:
+@dataclass(frozen=True, kw_only=True)
+class FeatureParams(Params):
     """SIFT settings.
 
     Attributes:

@@ -18,12 +18,13 @@ from numpy.typing import NDArray
 from threadpoolctl import threadpool_limits
 
 from megovista_core.geometry.so3 import so3_exp, so3_log
+from megovista_core.params import Params
 
 GRAVITY = 9.81
 
 
-@dataclass(frozen=True)
-class GravityParams:
+@dataclass(frozen=True, kw_only=True)
+class GravityParams(Params):
     """Attributes:
         accel_sigma: accelerometer noise driving the velocity at rest (m/s²).
         dynamic_scale: | ‖a‖ − g | (m/s²) at which that σ doubles.

@@ -16,10 +16,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from megovista_core.geometry.so3 import so3_exp, so3_log
+from megovista_core.params import Params
 
 
-@dataclass(frozen=True)
-class KeyframeParams:
+@dataclass(frozen=True, kw_only=True)
+class KeyframeParams(Params):
     """Thresholds of keyframe selection.
 
     Attributes:

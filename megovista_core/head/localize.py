@@ -19,10 +19,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from megovista_core.geometry.so3 import so3_exp
+from megovista_core.params import Params
 
 
-@dataclass(frozen=True)
-class LocalizeParams:
+@dataclass(frozen=True, kw_only=True)
+class LocalizeParams(Params):
     """Attributes:
         window: LK window (pixels). levels: LK pyramid levels.
         max_points: map points tracked per keyframe image (spatially spread).

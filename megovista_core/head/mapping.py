@@ -21,10 +21,11 @@ import pycolmap
 from numpy.typing import NDArray
 
 from megovista_core.errors import QualityError
+from megovista_core.params import Params
 
 
-@dataclass(frozen=True)
-class MappingParams:
+@dataclass(frozen=True, kw_only=True)
+class MappingParams(Params):
     """Attributes:
         init_min_tri_angle: degrees. ba_global_frames_ratio, ba_global_points_ratio,
         ba_global_max_refinements, ba_global_max_num_iterations: global BA rationing.

@@ -18,10 +18,11 @@ from numpy.typing import NDArray
 from megovista_core.camera.rig import RigCalibration
 from megovista_core.geometry.so3 import hat
 from megovista_core.head.features import ImageFeatures
+from megovista_core.params import Params
 
 
-@dataclass(frozen=True)
-class MatchingParams:
+@dataclass(frozen=True, kw_only=True)
+class MatchingParams(Params):
     """Attributes:
         forward: keyframes ahead matched within a camera.
         cross_next: also match different cameras between consecutive keyframes.

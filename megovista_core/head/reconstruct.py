@@ -32,10 +32,11 @@ from megovista_core.head.seed import SeedParams, build_seed, seed_scale, write_s
 from megovista_core.labels.trajectory import PoseTrajectory
 from megovista_core.progress import Progress, silent
 from megovista_core.recording.reader import Recording
+from megovista_core.params import Params
 
 
-@dataclass(frozen=True)
-class HeadParams:
+@dataclass(frozen=True, kw_only=True)
+class HeadParams(Params):
     """Every setting of the head stage, by step."""
 
     keyframes: KeyframeParams = KeyframeParams()

@@ -17,10 +17,11 @@ import numpy as np
 import pycolmap
 
 from megovista_core.head.mapping import native_log
+from megovista_core.params import Params
 
 
-@dataclass(frozen=True)
-class RefineParams:
+@dataclass(frozen=True, kw_only=True)
+class RefineParams(Params):
     """Attributes:
         near_m: points seen closer than this are treated as the wearer's own (moving) body.
         min_keep: near-point removal is skipped if it would leave fewer than this fraction.

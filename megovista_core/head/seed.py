@@ -21,10 +21,11 @@ from megovista_core.camera.rig import RigCalibration
 from megovista_core.geometry.triangulation import triangulate
 from megovista_core.head.colmap_db import DatabaseIds
 from megovista_core.head.features import ImageFeatures
+from megovista_core.params import Params
 
 
-@dataclass(frozen=True)
-class SeedParams:
+@dataclass(frozen=True, kw_only=True)
+class SeedParams(Params):
     """Attributes:
         min_points: fewer valid seed points and the mapper initialises itself.
         max_depth_m: seed points further than this are dropped (weak depth at the baseline).

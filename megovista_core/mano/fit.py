@@ -38,6 +38,7 @@ from megovista_core.geometry.so3 import hat, so3_exp, so3_log
 from megovista_core.mano.anatomy import joint_axes, rom_limits_rad
 from megovista_core.mano.layer import NUM_BETAS, PARENTS21, HandLayer
 from megovista_core.mano.skeleton import OPENPOSE_FROM_MANO21
+from megovista_core.params import Params
 
 Array = NDArray[np.float64]
 
@@ -62,8 +63,8 @@ NP = NP_GO + NP_POSE + NP_WRIST + NP_BETAS   # 61 parameters per hand
 S_GO, S_POSE, S_WRIST, S_BETAS = 0, 3, 48, 51
 
 
-@dataclass(frozen=True)
-class FitParams:
+@dataclass(frozen=True, kw_only=True)
+class FitParams(Params):
     """Settings of the per-frame fit.
 
     Attributes:

@@ -37,10 +37,10 @@ from megovista_core.mano.lifting import lift_hand_pose
 from megovista_core.mano.optimise.observations import HandInit
 from megovista_core.mano.palm_pose import PALM_JOINTS, palm_poses
 from megovista_core.mano.skeleton import OPENPOSE_FROM_MANO21
+from megovista_core.params import Params
 
 Array = NDArray[np.float64]
 RANGE_NONE, RANGE_SIZE, RANGE_DEPTH = 0, 1, 2
-DEPTH_HANDS_HEADER = ["timestamp", "track", "u", "v", "range_m", "confidence", "valid_fraction"]
 
 
 @dataclass
@@ -58,36 +58,14 @@ class WristRanges:
 
     @staticmethod
     def read_csv(path: str | Path) -> "WristRanges":
-        """Read ``depth/hands.csv`` (``timestamp,track,u,v,range_m,confidence,valid_fraction``).
+        """Read the depth stage's ``hands.csv`` (:func:`megovista_core.depth.stage.read_wrist_ranges`)."""
+        from megovista_core.depth.stage import read_wrist_ranges
 
-        Rows with a non-finite or non-positive range are skipped.
-
-        Raises:
-            InputError: a malformed file (line named).
-        """
-        p = Path(path)
-        out: dict[tuple[int, int], tuple[float, float]] = {}
-        with open(p, newline="") as f:
-            rows = csv.reader(f)
-            header = [h.strip() for h in next(rows, [])]
-            if header != DEPTH_HANDS_HEADER:
-                raise InputError(f"{p}: header must be {','.join(DEPTH_HANDS_HEADER)}", topic=str(p),
-                                 field="header", rule="depth/hands.csv (DESIGN 4.4)")
-            for lineno, row in enumerate(rows, 2):
-                if not row:
-                    continue
-                try:
-                    ts, tr, r, c = int(row[0]), int(row[1]), float(row[4]), float(row[5])
-                except (ValueError, IndexError):
-                    raise InputError(f"{p}:{lineno}: malformed row", topic=str(p),
-                                     rule="depth/hands.csv (DESIGN 4.4)") from None
-                if np.isfinite(r) and r > 0 and np.isfinite(c) and c > 0:
-                    out[(ts, tr)] = (r, min(c, 1.0))
-        return WristRanges(out)
+        return WristRanges(read_wrist_ranges(path))
 
 
-@dataclass(frozen=True)
-class InitParams:
+@dataclass(frozen=True, kw_only=True)
+class InitParams(Params):
     """Settings of the per-frame initialisation.
 
     Attributes:
@@ -210,5 +188,5 @@ def init_frames(tracks: Sequence[FrameDetections], wrist_ranges: WristRanges | M
     return out
 
 
-__all__ = ["DEPTH_HANDS_HEADER", "HandInit", "InitParams", "RANGE_DEPTH", "RANGE_NONE", "RANGE_SIZE",
+__all__ = ["HandInit", "InitParams", "RANGE_DEPTH", "RANGE_NONE", "RANGE_SIZE",
            "WristRanges", "init_frames"]

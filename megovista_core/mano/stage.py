@@ -15,22 +15,44 @@ from pathlib import Path
 
 import numpy as np
 
+from megovista_core.depth.stage import HANDS_FILE as DEPTH_HANDS_FILE
 from megovista_core.detect.detections import TRACKS_FILE, read_tracks
+from megovista_core.head.stage import TRAJECTORY_FILE, read_trajectory
 from megovista_core.labels.hands_table import HandTrack, write_hands_csv
-from megovista_core.labels.trajectory import PoseTrajectory, read_tum
+from megovista_core.labels.npz import save_npz
+from megovista_core.labels.trajectory import PoseTrajectory
 from megovista_core.mano.frame_init import InitParams, WristRanges, init_frames
 from megovista_core.mano.layer import hand_layer
 from megovista_core.mano.optimise import OptimiseConfig, optimise_sequence
 from megovista_core.mano.optimise.observations import HandObservations, SequenceObservations
-from megovista_core.pipeline import StageInputs, StageResult, StageSpec, register
+from megovista_core.params import Params
 from megovista_core.progress import Progress
 from megovista_core.recording.reader import Recording
+from megovista_core.stage import StageInputs, StageResult, StageSpec, UserInput, register
 
 SIDES = ("left", "right")
+HANDS_WORLD_FILE = "hands_world.csv"
+HANDS_MID_FILE = "hands_mid.csv"
+MANO_FILE = "hands_mano.npz"
+INIT_MID_FILE = "init_hands_mid.csv"
+INIT_WORLD_FILE = "init_hands_world.csv"
+QC_INPUTS_FILE = "qc_inputs.npz"  # per-frame residuals, observation masks, observed keypoints
+SUMMARY_FILE = "mano.json"
 
 
-@dataclass(frozen=True)
-class ManoParams:
+def check_mano_dir(path: Path, recording: Path) -> None:
+    """The official MANO folder loads for both sides (``MANO_RIGHT.pkl`` / ``MANO_LEFT.pkl``)."""
+    for side in SIDES:
+        hand_layer(side, path)
+
+
+MANO_DIR = UserInput(name="mano_dir", kind="dir", source="plugin", check=check_mano_dir,
+                     help="a folder with the official MANO_RIGHT.pkl / MANO_LEFT.pkl "
+                          "(default: the built-in MANO-compatible skeleton)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ManoParams(Params):
     """Attributes:
         init: per-frame initialisation. optimise: the sequence objective and solver.
         wrist_surface_offset_m: the depth stage measures the skin at the wrist's pixel
@@ -99,23 +121,24 @@ def run(params: ManoParams, inputs: StageInputs, workdir: Path, progress: Progre
         calib = rec.calibration
         ts = rec.frame_timestamps_ns
     tracks = read_tracks(inputs.deps["detect"] / TRACKS_FILE, ts)
-    ranges = joint_ranges(WristRanges.read_csv(inputs.deps["depth"] / "hands.csv"), params.wrist_surface_offset_m)
-    traj = read_tum(inputs.deps["head"] / "head_trajectory.tum")
+    ranges = joint_ranges(WristRanges.read_csv(inputs.deps["depth"] / DEPTH_HANDS_FILE),
+                          params.wrist_surface_offset_m)
+    traj = read_trajectory(inputs.deps["head"])
     mano_dir = inputs.user.get("mano_dir")
     layers = {side: hand_layer(side, mano_dir) for side in SIDES}
     progress(0.02, "per-frame initialisation")
     init = init_frames(tracks, ranges, calib, layers, params.init)
     mid0, world0 = init_tables(init, traj)
-    write_hands_csv(workdir / "init_hands_mid.csv", mid0)
-    write_hands_csv(workdir / "init_hands_world.csv", world0)
+    write_hands_csv(workdir / INIT_MID_FILE, mid0)
+    write_hands_csv(workdir / INIT_WORLD_FILE, world0)
     obs = observations_from_tracks(tracks, ranges, ts)
     progress(0.1, "sequence optimisation")
     result = optimise_sequence(obs, init, traj, calib, layers,
                                params.optimise, progress=lambda f, m="": progress(0.1 + 0.88 * f, m))
-    write_hands_csv(workdir / "hands_world.csv", result.hands_table("world"))
-    write_hands_csv(workdir / "hands_mid.csv", result.hands_table("mid"))
-    np.savez(workdir / "hands_mano.npz", **result.mano_arrays())
-    np.savez(workdir / "qc_inputs.npz", timestamps_ns=ts, has_head_pose=result.has_head_pose,
+    write_hands_csv(workdir / HANDS_WORLD_FILE, result.hands_table("world"))
+    write_hands_csv(workdir / HANDS_MID_FILE, result.hands_table("mid"))
+    save_npz(workdir / MANO_FILE, **result.mano_arrays())
+    save_npz(workdir / QC_INPUTS_FILE, timestamps_ns=ts, has_head_pose=result.has_head_pose,
              **{f"{s}_residual": result.hands[s].residual for s in SIDES},
              **{f"{s}_observed": result.hands[s].observed for s in SIDES},
              **{f"{s}_keypoints": _observed_keypoints(obs.hands[s]) for s in SIDES})
@@ -123,15 +146,17 @@ def run(params: ManoParams, inputs: StageInputs, workdir: Path, progress: Progre
                "init_valid_frames": {s: int(init[s].valid.sum()) for s in SIDES},
                "present_frames": {s: int(result.hands[s].present.sum()) for s in SIDES},
                "observed_frames": {s: int(result.hands[s].observed.sum()) for s in SIDES}}
-    (workdir / "mano.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    (workdir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2, default=float) + "\n")
     brief = {k: v for k, v in summary.items() if k != "convergence"}
     brief["converged"] = result.convergence.converged
     brief["iterations"] = result.convergence.iterations
-    return StageResult(["hands_world.csv", "hands_mid.csv", "hands_mano.npz", "init_hands_mid.csv",
-                        "init_hands_world.csv", "qc_inputs.npz", "mano.json"], brief)
+    return StageResult(list(OUTPUTS), brief)
 
 
-SPEC = register(StageSpec("mano", ("ingest", "head", "detect", "depth"), run, ManoParams,
-                          user_inputs=("mano_dir",),
-                          publishes=(("hands_world.csv", "hands_world.csv"), ("hands_mid.csv", "hands_mid.csv"),
-                                     ("hands_mano.npz", "hands_mano.npz"))))
+OUTPUTS = (HANDS_WORLD_FILE, HANDS_MID_FILE, MANO_FILE, INIT_MID_FILE, INIT_WORLD_FILE, QC_INPUTS_FILE,
+           SUMMARY_FILE)
+SPEC = register(StageSpec(
+    name="mano", deps=("ingest", "head", "detect", "depth"), run=run, params_type=ManoParams,
+    inputs=(MANO_DIR,), writes=OUTPUTS,
+    reads=(("head", TRAJECTORY_FILE), ("detect", TRACKS_FILE), ("depth", DEPTH_HANDS_FILE)),
+    publishes=((HANDS_WORLD_FILE, HANDS_WORLD_FILE), (HANDS_MID_FILE, HANDS_MID_FILE), (MANO_FILE, MANO_FILE))))

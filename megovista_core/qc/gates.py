@@ -27,12 +27,13 @@ from numpy.typing import NDArray
 from megovista_core.eval.audit import AuditParams, finger_speed, frozen_frames, spike_frames, still_frames
 from megovista_core.labels.hands_table import HandsTable
 from megovista_core.qc.imu_scale import ScaleEstimate
+from megovista_core.params import Params
 
 BoolArray = NDArray[np.bool_]
 
 
-@dataclass(frozen=True)
-class QcParams:
+@dataclass(frozen=True, kw_only=True)
+class QcParams(Params):
     """Gate thresholds (DESIGN 6 defaults).
 
     Attributes:
@@ -199,7 +200,7 @@ def solver_spikes_gate(hands: HandsTable, residuals: dict[str, np.ndarray] | Non
     Args:
         hands: the label hand table (world frame), joints in metres.
         residuals: side -> (T,) per-frame optimiser residuals on the same frames (NaN where
-            none), e.g. :attr:`megovista_core.hands.optimise.result.HandSequence.residual`.
+            none), e.g. :attr:`megovista_core.mano.optimise.result.HandSequence.residual`.
         params: thresholds.
 
     Returns:
@@ -293,7 +294,7 @@ def coverage_gates(timestamps_ns: NDArray[np.int64], has_head_pose: BoolArray,
         timestamps_ns: (T,) rig-frame timestamps.
         has_head_pose: (T,) frames with a head pose.
         observed: side -> (T,) frames with a confident observation of that hand
-            (:attr:`megovista_core.hands.optimise.result.HandSequence.observed`).
+            (:attr:`megovista_core.mano.optimise.result.HandSequence.observed`).
         params: thresholds.
 
     Returns:

@@ -33,12 +33,13 @@ from megovista_core.camera.rig import RigCalibration
 from megovista_core.geometry.so3 import slerp
 from megovista_core.labels.trajectory import PoseTrajectory
 from megovista_core.recording.reader import ImuData
+from megovista_core.params import Params
 
 Array = NDArray[np.float64]
 
 
-@dataclass(frozen=True)
-class ImuScaleParams:
+@dataclass(frozen=True, kw_only=True)
+class ImuScaleParams(Params):
     """Settings of the IMU scale route.
 
     Attributes:

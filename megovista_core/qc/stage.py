@@ -8,25 +8,28 @@ coverage of head poses and of confident hand observations.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from megovista_core.head.stage import SUMMARY_FILE as HEAD_SUMMARY_FILE, TRAJECTORY_FILE, read_summary, read_trajectory
 from megovista_core.labels.hands_table import read_hands_csv
-from megovista_core.labels.trajectory import read_tum
-from megovista_core.pipeline import StageInputs, StageResult, StageSpec, register
+from megovista_core.mano.stage import HANDS_WORLD_FILE, QC_INPUTS_FILE
+from megovista_core.params import Params
 from megovista_core.progress import Progress
 from megovista_core.qc.gates import (QcParams, coverage_gates, fitted_scale_gate, frozen_fingers_gate,
                                      solver_spikes_gate)
 from megovista_core.qc.imu_scale import ImuScaleParams, estimate_imu_scale
 from megovista_core.qc.report import QcReport
 from megovista_core.recording.reader import Recording
+from megovista_core.stage import StageInputs, StageResult, StageSpec, register
+
+QC_FILE = "qc.json"
 
 
-@dataclass(frozen=True)
-class QcStageParams:
+@dataclass(frozen=True, kw_only=True)
+class QcStageParams(Params):
     """gates: thresholds (DESIGN 6 defaults). imu_scale: the IMU route's settings."""
 
     gates: QcParams = field(default_factory=QcParams)
@@ -35,8 +38,8 @@ class QcStageParams:
 
 def run(params: QcStageParams, inputs: StageInputs, workdir: Path, progress: Progress) -> StageResult:
     head_dir, mano_dir = inputs.deps["head"], inputs.deps["mano"]
-    traj = read_tum(head_dir / "head_trajectory.tum")
-    head = json.loads((head_dir / "head.json").read_text())
+    traj = read_trajectory(head_dir)
+    head = read_summary(head_dir)
     with Recording(inputs.recording) as rec:
         calib = rec.calibration
         imu = rec.imu() if rec.has_imu else None
@@ -44,8 +47,8 @@ def run(params: QcStageParams, inputs: StageInputs, workdir: Path, progress: Pro
     progress(0.1, "fitted scale")
     imu_est = estimate_imu_scale(traj, imu, calib, params.imu_scale) if imu is not None else None
     gates = [fitted_scale_gate(imu_est, head.get("seed_scale"), params.gates, head.get("seed_scale_sigma"))]
-    hands = read_hands_csv(mano_dir / "hands_world.csv")
-    q = np.load(mano_dir / "qc_inputs.npz")
+    hands = read_hands_csv(mano_dir / HANDS_WORLD_FILE)
+    q = np.load(mano_dir / QC_INPUTS_FILE)
     progress(0.5, "hand gates")
     keypoints = {s: q[f"{s}_keypoints"] for s in hands if f"{s}_keypoints" in q.files}
     gates.append(frozen_fingers_gate(hands, params.gates, keypoints))
@@ -54,9 +57,12 @@ def run(params: QcStageParams, inputs: StageInputs, workdir: Path, progress: Pro
     interpolated[np.asarray(head.get("interpolated_frames", []), dtype=np.int64)] = True
     gates.extend(coverage_gates(ts, ~interpolated, {s: q[f"{s}_observed"] for s in hands}, params.gates))
     report = QcReport(gates)
-    report.write(workdir / "qc.json")
-    return StageResult(["qc.json"], {"verdict": report.verdict, "failed": report.failed})
+    report.write(workdir / QC_FILE)
+    return StageResult([QC_FILE], {"verdict": report.verdict, "failed": report.failed})
 
 
-SPEC = register(StageSpec("qc", ("ingest", "head", "mano"), run, QcStageParams,
-                          publishes=(("qc.json", "qc.json"),)))
+SPEC = register(StageSpec(
+    name="qc", deps=("ingest", "head", "mano"), run=run, params_type=QcStageParams, writes=(QC_FILE,),
+    reads=(("head", TRAJECTORY_FILE), ("head", HEAD_SUMMARY_FILE), ("mano", HANDS_WORLD_FILE),
+           ("mano", QC_INPUTS_FILE)),
+    publishes=((QC_FILE, QC_FILE),)))

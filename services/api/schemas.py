@@ -17,8 +17,10 @@ class EpisodeCreate(BaseModel):
                                         description="a retried init with the same key returns the same episode")
     sha256: str | None = Field(None, description="the whole file's SHA-256 (hex), verified at commit")
     size_bytes: int | None = Field(None, gt=0, description="the whole file's size, verified at commit")
-    params: dict[str, dict[str, Any]] = Field(default_factory=dict,
-                                              description="stage name -> parameter overrides")
+    params: dict[str, dict[str, Any]] = Field(
+        default_factory=dict, description="stage name -> parameter overrides, nested like the stage's "
+        "parameters (e.g. {\"qc\": {\"gates\": {\"max_scale_error\": 0.03}}}); {\"preset\": NAME} picks a "
+        "named preset; checked at init and at commit (422 naming the field)")
     webhook_url: str | None = Field(None, max_length=2000, description="POSTed once the episode finishes")
     webhook_secret: str | None = Field(None, max_length=200, description="HMAC-SHA256 key signing the webhook")
 
@@ -78,6 +80,7 @@ class EpisodeOut(BaseModel):
     publish_count: int
     last_error: dict[str, Any] | None = Field(description="{stage, kind, message, topic?, field?, rule?}")
     plan: list[str]
+    inputs: dict[str, Any] = Field(default_factory=dict, description="user inputs: name -> {sha256, size_bytes}")
     stages: list[StageOut] | None = None
     progress: float | None = None
     timings: dict[str, Any] | None = None
@@ -87,6 +90,13 @@ class EpisodeOut(BaseModel):
 class EpisodeList(BaseModel):
     items: list[EpisodeOut]
     total: int
+
+
+class InputOut(BaseModel):
+    name: str
+    key: str
+    sha256: str
+    size_bytes: int
 
 
 class PartOut(BaseModel):

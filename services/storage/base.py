@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import BinaryIO, Iterable
 
 from megovista_core.errors import MegovistaError
-from megovista_core.pipeline import MANIFEST
+from megovista_core.stage import MANIFEST
 
 
 class ObjectNotFound(MegovistaError, KeyError):

@@ -3,12 +3,13 @@
 - ``episodes/{id}/recording.mcap`` — the committed recording;
 - ``episodes/{id}/{stage}/{input_hash}/...`` — a stage's artifacts, ``manifest.json`` written last;
 - ``episodes/{id}/labels/...`` — the published label folder (DESIGN 4.4);
-- ``uploads/{id}/parts/{n:06d}`` — upload parts until commit.
+- ``uploads/{id}/parts/{n:06d}`` — upload parts until commit;
+- ``inputs/{id}/{name}`` — user inputs sent with the upload (external detections).
 """
 
 from __future__ import annotations
 
-from megovista_core.pipeline import MANIFEST
+from megovista_core.stage import MANIFEST
 
 
 def episode_prefix(episode_id: str) -> str:
@@ -25,6 +26,10 @@ def part_key(episode_id: str, number: int) -> str:
 
 def parts_prefix(episode_id: str) -> str:
     return f"uploads/{episode_id}/"
+
+
+def input_key(episode_id: str, name: str) -> str:
+    return f"inputs/{episode_id}/{name}"
 
 
 def artifact_prefix(episode_id: str, stage: str, input_hash: str) -> str:

@@ -18,7 +18,7 @@ from megovista_core.detect.detections import read_tracks, tracks_by_timestamp
 from megovista_core.errors import InputError, QualityError
 from megovista_core.labels.hands_table import read_hands_csv
 from megovista_core.labels.trajectory import read_tum
-from megovista_core.pipeline import StageInputs, stages
+from megovista_core.stage import StageInputs, registered_stages
 from megovista_core.progress import silent
 
 
@@ -35,9 +35,9 @@ def stage_out(tiny_episode: Path, tiny_tracks: Path, tmp_path_factory: pytest.Te
 
 
 def test_stage_is_registered_as_specified() -> None:
-    spec = stages()["depth"]
+    spec = registered_stages()["depth"]
     assert spec.deps == ("ingest", "detect")
-    assert spec.user_inputs == ("stereo_onnx",)
+    assert spec.input_names == ("stereo_onnx",)
     assert spec.params_type is DepthParams
     assert dict(spec.publishes) == {"hands.csv": "depth/hands.csv", "keyframes": "depth/keyframes"}
 

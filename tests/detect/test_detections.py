@@ -102,10 +102,10 @@ def test_backend_choice(tmp_path: Path) -> None:
     assert resolve_backend(BackendParams(), {"detections": tmp_path / "x"}) == "replay"
     with pytest.raises(InputError, match="needs a detections file"):
         resolve_backend(BackendParams(backend="replay"), {})
-    with pytest.raises(InputError, match="needs a model path"):
+    with pytest.raises(InputError, match="needs the detector"):
         resolve_backend(BackendParams(backend="onnx"), {})
-    with pytest.raises(InputError, match="unknown detection backend"):
-        resolve_backend(BackendParams(backend="yolo"), {})
+    with pytest.raises(InputError, match="backend must be"):  # checked when the params are built
+        BackendParams(backend="yolo")
     p = _write(tmp_path / "d.jsonl", [{"timestamp_ns": t, "hands": [_hand()]} for t in TS])
     r = ReplayDetector(p, TS)
     assert not r.needs_images and len(r.detect(None, 2_000, 1)) == 1

@@ -13,20 +13,22 @@ from megovista_core.detect.backends import BackendParams
 from megovista_core.detect.detections import read_tracks
 from megovista_core.detect.stage import DetectParams
 from megovista_core.errors import InputError
-from megovista_core.pipeline import publish_labels, run_local, stages
+from megovista_core.pipeline import local_plan, publish_labels, run_local
+from megovista_core.stage import registered_stages
 from megovista_core.recording.reader import Recording
 
 
 def test_stage_is_registered() -> None:
-    spec = stages()["detect"]
-    assert spec.deps == ("ingest",) and spec.user_inputs == ("detections",)
+    spec = registered_stages()["detect"]
+    assert spec.deps == ("ingest",) and spec.input_names == ("detections", "hand_detector_onnx")
     assert spec.publishes == (("tracks.jsonl", "hands/tracks.jsonl"),)
     assert spec.params_type is DetectParams
 
 
 def test_replay_detect_stage_writes_tracks(tiny_episode: Path, tmp_path: Path) -> None:
     rec = tiny_episode / "recording.mcap"
-    runs = run_local(rec, tmp_path / "work", ["detect"], {}, {"detections": tiny_episode / "detections.jsonl"})
+    runs = run_local(rec, tmp_path / "work", local_plan(["detect"]),
+                     inputs={"detections": tiny_episode / "detections.jsonl"})
     run = runs["detect"]
     assert run.manifest["summary"]["backend"] == "replay"
     with Recording(rec) as r:
@@ -44,13 +46,14 @@ def test_replay_detect_stage_writes_tracks(tiny_episode: Path, tmp_path: Path) -
     assert s["bystander_as_wearer_count"] == 0
     assert s["handedness_error"] <= 0.01
     # Published where DESIGN 4.4 puts it; a re-run is reused.
-    publish_labels(runs, tmp_path / "labels")
+    publish_labels(local_plan(["detect"]), runs, tmp_path / "labels")
     assert (tmp_path / "labels" / "hands" / "tracks.jsonl").is_file()
-    again = run_local(rec, tmp_path / "work", ["detect"], {}, {"detections": tiny_episode / "detections.jsonl"})
+    again = run_local(rec, tmp_path / "work", local_plan(["detect"]),
+                      inputs={"detections": tiny_episode / "detections.jsonl"})
     assert again["detect"].skipped
 
 
-def test_bad_detections_fail_the_stage_with_the_line(tiny_episode: Path, tmp_path: Path) -> None:
+def test_bad_detections_are_refused_before_any_stage_with_the_line(tiny_episode: Path, tmp_path: Path) -> None:
     lines = (tiny_episode / "detections.jsonl").read_text().splitlines()
     d = json.loads(lines[4])
     d["timestamp_ns"] += 1
@@ -58,13 +61,14 @@ def test_bad_detections_fail_the_stage_with_the_line(tiny_episode: Path, tmp_pat
     bad = tmp_path / "bad.jsonl"
     bad.write_text("\n".join(lines) + "\n")
     with pytest.raises(InputError) as e:
-        run_local(tiny_episode / "recording.mcap", tmp_path / "work", ["detect"], {}, {"detections": bad})
+        run_local(tiny_episode / "recording.mcap", tmp_path / "work", local_plan(["detect"]),
+                  inputs={"detections": bad})
     assert "line 5" in str(e.value) and e.value.field == "timestamp_ns"
-    assert e.value.stage == "detect"
+    assert not (tmp_path / "work").exists()  # refused before any stage ran, like a bad upload at commit
 
 
 def test_auto_without_detections_runs_mediapipe(tiny_episode: Path, tmp_path: Path) -> None:
-    runs = run_local(tiny_episode / "recording.mcap", tmp_path / "work", ["detect"], {})
+    runs = run_local(tiny_episode / "recording.mcap", tmp_path / "work", local_plan(["detect"]), {})
     s = runs["detect"].manifest["summary"]
     assert s["backend"] == "mediapipe" and s["frames"] == 30
     with Recording(tiny_episode / "recording.mcap") as r:
@@ -73,6 +77,6 @@ def test_auto_without_detections_runs_mediapipe(tiny_episode: Path, tmp_path: Pa
 
 
 def test_onnx_backend_needs_its_model(tiny_episode: Path, tmp_path: Path) -> None:
-    with pytest.raises(InputError, match="model path"):
-        run_local(tiny_episode / "recording.mcap", tmp_path / "work", ["detect"],
+    with pytest.raises(InputError, match="hand_detector_onnx"):
+        run_local(tiny_episode / "recording.mcap", tmp_path / "work", local_plan(["detect"]),
                   {"detect": DetectParams(backend=BackendParams(backend="onnx"))})

@@ -13,13 +13,13 @@ from pathlib import Path
 
 import pytest
 
-from megovista_core.pipeline import publish_labels, run_local
+from megovista_core.pipeline import local_plan, publish_labels, run_local
 from megovista_core.recording.edit import copy_recording, scale_baselines
 from megovista_core.recording.reader import Recording
 from megovista_core.sim.episode import SimConfig, simulate_episode
 
 CFG = SimConfig(seed=21, day=0, seconds=20.0, fps=30.0, width=256, height=256, bystanders=1, workers=1)
-STAGES = ["ingest", "head", "detect", "depth", "mano", "qc"]
+PLAN = local_plan()  # every registered stage, qc last
 
 
 @pytest.fixture(scope="module")
@@ -30,8 +30,8 @@ def episode(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _qc(recording: Path, detections: Path, root: Path, work: Path | None = None) -> dict:
-    runs = run_local(recording, work or root / "work", STAGES, {}, {"detections": detections})
-    publish_labels(runs, root)
+    runs = run_local(recording, work or root / "work", PLAN, inputs={"detections": detections})
+    publish_labels(PLAN, runs, root)
     d = json.loads((root / "qc.json").read_text())
     return {"verdict": d["verdict"], **{g["name"]: g for g in d["gates"]}}
 

@@ -232,7 +232,7 @@ def test_cancel_is_cooperative_and_restart_reuses_artifacts(svc: Svc, recording:
 
 
 def test_qc_fail_then_reviewer_override_publishes_with_reason(svc: Svc, recording: Path) -> None:
-    eid, _ = upload(svc.client, svc.key, recording, parts=1, params={"qc": {"min_frames": 1000}})
+    eid, _ = upload(svc.client, svc.key, recording, parts=1, params={"qc": {"gates": {"min_frames": 1000}}})
     e = wait_state(svc.client, svc.key, eid, DONE)
     assert e["state"] == "qc_failed" and e["publish_count"] == 0
     qc = svc.client.get(f"/v1/episodes/{eid}/qc", headers=svc.h()).json()

@@ -9,12 +9,13 @@ from pathlib import Path
 
 import yaml
 
-from megovista_core.pipeline import STAGE_ORDER
+from megovista_core.plan import make_plan
 from services.dispatch import CONTROL_QUEUE
 from services.settings import ServiceSettings
 
 ROOT = Path(__file__).resolve().parents[2]
-QUEUES = list(STAGE_ORDER) + [CONTROL_QUEUE]
+STAGES = make_plan().stages  # the registered graph, in its order
+QUEUES = list(STAGES) + [CONTROL_QUEUE]
 SETTINGS = {f"MEGOVISTA_{f.name.upper()}" for f in fields(ServiceSettings)} | {"MEGOVISTA_MIGRATIONS_DIR"}
 
 
@@ -47,7 +48,7 @@ def test_kubernetes_manifests() -> None:
         assert c["args"][:3] == ["worker", "-Q", q]
         assert {"cpu", "memory"} <= set(c["resources"]["requests"])
     scaled = {d["spec"]["scaleTargetRef"]["name"]: d for d in docs if d["kind"] == "ScaledObject"}
-    assert set(scaled) == {f"megovista-worker-{q}" for q in STAGE_ORDER}
+    assert set(scaled) == {f"megovista-worker-{q}" for q in STAGES}
     for name, d in scaled.items():
         assert d["spec"]["triggers"][0]["metadata"]["listName"] == "megovista:" + name.rsplit("-", 1)[1]
     text = "".join(f.read_text() for f in (ROOT / "deploy").rglob("*") if f.is_file())

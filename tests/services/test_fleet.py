@@ -18,6 +18,7 @@ from sqlalchemy import func, select
 from benchmarks.localfleet import FleetProcess, LocalFleet
 from services.api import create_app
 from services.auth import create_api_key
+from services.broker import CeleryDispatcher
 from services.context import ServiceContext, build_context
 from services.models import Event, StageRun
 from services.settings import ServiceSettings
@@ -58,7 +59,7 @@ def fleet(pg_url: str, redis_broker: tuple[str, str], s3_endpoint: str,
         s3_access_key="megovista", s3_secret_key="megovista", broker_url=broker, redis_key_prefix=prefix,
         graph=GRAPH_PATH, heartbeat_s=0.3, lease_ttl_s=3.0, reconcile_interval_s=1.0, resend_after_s=30.0,
         retry_backoff_s=0.5, visibility_timeout_s=3600, work_dir=work / "api")
-    ctx = build_context(settings, create_bucket=True)
+    ctx = build_context(settings, CeleryDispatcher.for_settings, create_bucket=True)
     local = LocalFleet(settings.with_(work_dir=work / "workers"), work / "logs")
     f = Fleet(ctx, local)
     try:
@@ -134,7 +135,7 @@ def test_corrupt_file_fails_at_commit(fleet: Fleet, recording: Path, tmp_path: P
 
 def test_cross_project_reads_are_404(fleet: Fleet, recording: Path) -> None:
     eid, _ = upload(fleet.client, fleet.key_a, recording, parts=1, name="a-only",
-                    params={"qc": {"max_gravity_error": 2.0}})
+                    params={"qc": {"gates": {"max_gravity_error": 2.0}}})
     wait_state(fleet.client, fleet.key_a, eid, DONE)
     for path in (f"/v1/episodes/{eid}", f"/v1/episodes/{eid}/labels", f"/v1/episodes/{eid}/qc",
                  f"/v1/episodes/{eid}/parts"):
@@ -145,12 +146,13 @@ def test_cross_project_reads_are_404(fleet: Fleet, recording: Path) -> None:
 
 
 def test_restart_from_stage_reuses_artifacts(fleet: Fleet, recording: Path) -> None:
-    eid, _ = upload(fleet.client, fleet.key_a, recording, parts=2, params={"qc": {"max_gravity_error": 3.0}})
+    eid, _ = upload(fleet.client, fleet.key_a, recording, parts=2,
+                    params={"qc": {"gates": {"max_gravity_error": 3.0}}})
     assert wait_state(fleet.client, fleet.key_a, eid, DONE)["state"] == "published"
     before = _runs(fleet, eid)
     objects_before = set(fleet.ctx.store.list(keys.episode_prefix(eid)))
     r = fleet.client.post(f"/v1/episodes/{eid}/restart?from_stage=motion",
-                          json={"params": {"qc": {"min_frames": 3}}}, headers=fleet.h(fleet.key_a))
+                          json={"params": {"qc": {"gates": {"min_frames": 3}}}}, headers=fleet.h(fleet.key_a))
     assert r.status_code == 202, r.text
     e = wait_for(lambda: episode(fleet.client, fleet.key_a, eid),
                  lambda e: e["state"] in DONE and e["publish_count"] == 2, 60)
@@ -166,7 +168,7 @@ def test_restart_from_stage_reuses_artifacts(fleet: Fleet, recording: Path) -> N
 
 def test_killed_worker_task_is_picked_up_and_published_once(fleet: Fleet, recording: Path) -> None:
     eid, _ = upload(fleet.client, fleet.key_a, recording, parts=1,
-                    params={"brightness": {"hold_s": 4.0}, "qc": {"max_gravity_error": 4.0}})
+                    params={"brightness": {"hold_s": 4.0}, "qc": {"gates": {"max_gravity_error": 4.0}}})
     wait_for(lambda: episode(fleet.client, fleet.key_a, eid),
              lambda e: any(s["name"] == "brightness" and s["message"] == "holding" for s in e["stages"]), 60)
     victim = fleet.worker

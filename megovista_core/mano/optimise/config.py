@@ -11,9 +11,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from megovista_core.params import Params
 
-@dataclass(frozen=True)
-class TermWeights:
+
+@dataclass(frozen=True, kw_only=True)
+class TermWeights(Params):
     """Dimensionless multipliers of the terms (0 switches a term off).
 
     Attributes:
@@ -43,8 +45,8 @@ class TermWeights:
     shape: float = 1.0
 
 
-@dataclass(frozen=True)
-class TermScales:
+@dataclass(frozen=True, kw_only=True)
+class TermScales(Params):
     """Expected residual sizes (the σ each residual is divided by) and Huber thresholds.
 
     Attributes:
@@ -81,8 +83,8 @@ class TermScales:
     shape: float = 1.0
 
 
-@dataclass(frozen=True)
-class AnatomyLimits:
+@dataclass(frozen=True, kw_only=True)
+class AnatomyLimits(Params):
     """Anatomical limits beyond :func:`megovista_core.mano.anatomy.rom_limits_rad`.
 
     Attributes:
@@ -107,8 +109,8 @@ class AnatomyLimits:
     root_omega_max_rad_s: float = 20.0
 
 
-@dataclass(frozen=True)
-class SelectionConfig:
+@dataclass(frozen=True, kw_only=True)
+class SelectionConfig(Params):
     """Observation selection (paper: confidence, depth validity and dispersion, joint spread,
     bone-ratio consistency, left–right agreement).
 
@@ -165,8 +167,8 @@ class SelectionConfig:
     min_track_frames: int = 3
 
 
-@dataclass(frozen=True)
-class SolverConfig:
+@dataclass(frozen=True, kw_only=True)
+class SolverConfig(Params):
     """The solver (batched torch), chunked with overlap so memory stays bounded.
 
     Attributes:
@@ -242,8 +244,8 @@ class SolverConfig:
     threads: int = 1
 
 
-@dataclass(frozen=True)
-class OptimiseConfig:
+@dataclass(frozen=True, kw_only=True)
+class OptimiseConfig(Params):
     """Everything the sequence optimiser is told (built once, passed down).
 
     Attributes:

@@ -1,4 +1,4 @@
-"""Episodes: upload (init, parts, commit), list, status, cancel, restart."""
+"""Episodes: upload (init, parts, user inputs, commit), list, status, cancel, restart."""
 
 from __future__ import annotations
 
@@ -13,7 +13,8 @@ from sqlalchemy import func, select
 from megovista_core.errors import InputError
 from services import orchestrator, uploads
 from services.api.deps import CtxDep, Reader, Uploader
-from services.api.schemas import CommitBody, CommitOut, EpisodeCreate, EpisodeList, EpisodeOut, PartOut, RestartBody
+from services.api.schemas import (CommitBody, CommitOut, EpisodeCreate, EpisodeList, EpisodeOut, InputOut,
+                                  PartOut, RestartBody)
 from services.context import ServiceContext
 from services.models import EPISODE_STATES, Episode, QcResult
 from services.views import episode_view, get_episode
@@ -44,33 +45,46 @@ def create(body: EpisodeCreate, ctx: CtxDep, p: Uploader, response: Response) ->
     return view(ctx, ep.id)
 
 
-@router.put("/{episode_id}/parts/{n}", response_model=PartOut,
-            summary="Upload part n (1-based, any order; a re-sent part overwrites)")
-async def put_part(episode_id: str, n: int, request: Request, ctx: CtxDep, p: Uploader,
-                   x_part_sha256: Annotated[str | None, Header()] = None) -> dict:
-    ep = await run_in_threadpool(load, ctx, p.project, episode_id)
-    limit = ctx.settings.max_part_bytes
+async def _receive(request: Request, limit: int, what: str, store) -> dict:
+    """The request body, spooled (at most ``limit`` bytes), handed to ``store(chunks)`` on a
+    worker thread."""
     spool = tempfile.SpooledTemporaryFile(max_size=16 << 20)
     size = 0
     try:
         async for chunk in request.stream():
             size += len(chunk)
             if size > limit:
-                raise InputError(f"part larger than {limit} bytes", field="n", rule="max_part_bytes")
+                raise InputError(f"{what} larger than {limit} bytes", field=what, rule="max_part_bytes")
             spool.write(chunk)
         spool.seek(0)
 
         def chunks():
-            while True:
-                b = spool.read(1 << 20)
-                if not b:
-                    return
+            while b := spool.read(1 << 20):
                 yield b
 
-        part = await run_in_threadpool(uploads.put_part, ctx, ep, n, chunks(), x_part_sha256)
+        return await run_in_threadpool(store, chunks())
     finally:
         spool.close()
+
+
+@router.put("/{episode_id}/parts/{n}", response_model=PartOut,
+            summary="Upload part n (1-based, any order; a re-sent part overwrites)")
+async def put_part(episode_id: str, n: int, request: Request, ctx: CtxDep, p: Uploader,
+                   x_part_sha256: Annotated[str | None, Header()] = None) -> dict:
+    ep = await run_in_threadpool(load, ctx, p.project, episode_id)
+    part = await _receive(request, ctx.settings.max_part_bytes, "n",
+                          lambda chunks: uploads.put_part(ctx, ep, n, chunks, x_part_sha256))
     return {"n": part.number, "size_bytes": part.size_bytes, "sha256": part.sha256}
+
+
+@router.put("/{episode_id}/inputs/{name}", response_model=InputOut,
+            summary="Before commit: a user input, e.g. external detections (DESIGN 4.2 JSON Lines) "
+                    "as the body; checked against the recording at commit; a re-sent input overwrites")
+async def put_input(episode_id: str, name: str, request: Request, ctx: CtxDep, p: Uploader,
+                    x_sha256: Annotated[str | None, Header()] = None) -> dict:
+    ep = await run_in_threadpool(load, ctx, p.project, episode_id)
+    return await _receive(request, ctx.settings.max_part_bytes, name,
+                          lambda chunks: uploads.put_input(ctx, ep, name, chunks, x_sha256))
 
 
 @router.get("/{episode_id}/parts", response_model=list[PartOut], summary="Parts received so far (to resume)")
