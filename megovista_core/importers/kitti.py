@@ -5,7 +5,11 @@ Layout::
     SEQUENCE/image_0/000000.png …   left  (or image_l/; image_2/ for the colour pair)
     SEQUENCE/image_1/000000.png …   right (or image_r/; image_3/)
     SEQUENCE/calib.txt              "P0: 12 numbers" … rectified 3×4 projections (P2/P3 for
-                                    the colour pair), pixels, camera i from the reference camera 0
+                                    the colour pair), pixels, camera i from the reference camera 0;
+                                    or the headerless variant KITTI-derived repositories carry:
+                                    bare rows of 12 numbers, taken as P0, P1, … in order (a
+                                    headerless file lists the pair it ships with, so its first
+                                    two rows serve image_2/image_3 too). The report says which.
     SEQUENCE/times.txt              optional, one time per frame, seconds
     SEQUENCE/poses.txt              optional, 12 numbers per frame: the 3×4 pose of camera 0
                                     in the first frame's camera-0 frame
@@ -67,32 +71,71 @@ class KittiImportOptions:
     policy: ConversionPolicy = field(default_factory=ConversionPolicy)
 
 
+#: How ``calib.txt`` named its rows: ``named`` (``P0: …`` as the official KITTI files) or
+#: ``headerless`` (bare rows of 12 numbers, as KITTI-derived repositories carry it).
+CALIB_NAMED, CALIB_HEADERLESS = "named", "headerless"
+
+
 def read_calib(path: Path) -> dict[str, NDArray[np.float64]]:
     """``calib.txt`` as name -> (3, 4) matrix (other shapes are kept flat).
 
+    Both variants are read: ``NAME: numbers`` rows, or headerless rows of 12 numbers each
+    (taken as ``P0``, ``P1``, … in order); :func:`read_calib_variant` also says which.
+
     Raises:
-        InputError: unreadable or a non-numeric entry.
+        InputError: unreadable, a non-numeric entry, or a mix of the two variants.
+    """
+    return read_calib_variant(path)[0]
+
+
+def read_calib_variant(path: Path) -> tuple[dict[str, NDArray[np.float64]], str]:
+    """``calib.txt`` as (name -> (3, 4) matrix, :data:`CALIB_NAMED` | :data:`CALIB_HEADERLESS`).
+
+    A headerless file has only rows of exactly 12 numbers; row ``i`` (blank lines skipped)
+    is ``P{i}``. A named file has ``NAME: numbers`` on every non-blank row.
+
+    Raises:
+        InputError: unreadable, empty, a non-numeric entry, a headerless row without 12
+            numbers, or named and headerless rows in one file.
     """
     try:
         text = Path(path).read_text()
     except OSError as e:
         raise InputError(f"cannot read {path}: {e}", topic=str(path),
                          rule="file must exist and be readable") from None
-    out: dict[str, NDArray[np.float64]] = {}
-    for lineno, line in enumerate(text.splitlines(), 1):
-        if not line.strip():
-            continue
-        m = re.match(r"^\s*([A-Za-z0-9_]+)\s*:\s*(.*)$", line)
+    rows = [(lineno, line) for lineno, line in enumerate(text.splitlines(), 1) if line.strip()]
+    if not rows:
+        raise InputError(f"{path} is empty", topic=str(path), field="line 1",
+                         rule="KITTI calib.txt: 'P0: 12 numbers' rows or bare rows of 12 numbers")
+    named = [re.match(r"^\s*([A-Za-z0-9_]+)\s*:\s*(.*)$", line) for _, line in rows]
+    if not any(named):
+        out: dict[str, NDArray[np.float64]] = {}
+        for i, (lineno, line) in enumerate(rows):
+            try:
+                vals = np.array([float(x) for x in line.split()], np.float64)
+            except ValueError:
+                raise InputError(f"{path}:{lineno}: expected 'NAME: numbers' or 12 numbers",
+                                 topic=str(path), field=f"line {lineno}",
+                                 rule="KITTI calib.txt") from None
+            if len(vals) != 12:
+                raise InputError(f"{path}:{lineno}: a headerless row has {len(vals)} numbers, "
+                                 f"not 12", topic=str(path), field=f"P{i} (line {lineno})",
+                                 rule="headerless KITTI calib.txt: rows of 12 numbers, P0, P1, …")
+            out[f"P{i}"] = vals.reshape(3, 4)
+        return out, CALIB_HEADERLESS
+    out = {}
+    for (lineno, line), m in zip(rows, named):
         if not m:
-            raise InputError(f"{path}:{lineno}: expected 'NAME: numbers'", topic=str(path),
-                             field=f"line {lineno}", rule="KITTI calib.txt")
+            raise InputError(f"{path}:{lineno}: expected 'NAME: numbers' (the other rows are "
+                             f"named)", topic=str(path), field=f"line {lineno}",
+                             rule="KITTI calib.txt: all rows named or none")
         try:
             vals = np.array([float(x) for x in m.group(2).split()], np.float64)
         except ValueError:
             raise InputError(f"{path}:{lineno}: {m.group(1)} is not numeric", topic=str(path),
                              field=m.group(1), rule="KITTI calib.txt") from None
         out[m.group(1)] = vals.reshape(3, 4) if len(vals) == 12 else vals
-    return out
+    return out, CALIB_NAMED
 
 
 def decompose_projection(P: NDArray[np.float64], name: str, src: str
@@ -213,11 +256,17 @@ def import_kitti(src: str | Path, out: str | Path, reference_dir: str | Path | N
                          rule="image_0 + image_1, image_l + image_r, or image_2 + image_3")
     left_dir, right_dir, p_left, p_right = layout
     calib_path = root / "calib.txt"
-    calib = read_calib(calib_path)
+    calib, calib_variant = read_calib_variant(calib_path)
+    if calib_variant == CALIB_HEADERLESS and p_left not in calib:
+        # a headerless file lists only the pair it ships with (image_2/image_3 included):
+        # its first two rows are that pair's left and right projections.
+        p_left, p_right = "P0", "P1"
     for key in (p_left, p_right):
         if key not in calib:
-            raise InputError(f"{calib_path} has no {key}", topic=str(calib_path), field=key,
-                             rule=f"{left_dir}/{right_dir} need {p_left} and {p_right}")
+            extra = (f" (headerless: {len(calib)} row(s), taken as "
+                     f"{', '.join(calib)})" if calib_variant == CALIB_HEADERLESS else "")
+            raise InputError(f"{calib_path} has no {key}{extra}", topic=str(calib_path),
+                             field=key, rule=f"{left_dir}/{right_dir} need {p_left} and {p_right}")
     k_l, left_from_ref = decompose_projection(calib[p_left], p_left, str(calib_path))
     k_r, right_from_ref = decompose_projection(calib[p_right], p_right, str(calib_path))
     left_files, right_files = _images(root / left_dir), _images(root / right_dir)
@@ -265,6 +314,12 @@ def import_kitti(src: str | Path, out: str | Path, reference_dir: str | Path | N
     report = ImportReport("kitti", str(src), str(out))
     report.camera_map = {"mid": left_dir, "right": right_dir}
     report.notes.append(time_note)
+    if calib_variant == CALIB_HEADERLESS:
+        report.notes.append(f"calib.txt: headerless variant ({len(calib)} rows of 12 numbers, "
+                            f"taken as {', '.join(calib)} in order); {p_left}/{p_right} used")
+    else:
+        report.notes.append(f"calib.txt: named rows ({', '.join(calib)}); "
+                            f"{p_left}/{p_right} used")
     report.notes.append(f"baseline {float(np.linalg.norm(right_from_mid.t)):.6f} m from "
                         f"{p_left}/{p_right}; no IMU")
 
