@@ -112,6 +112,25 @@ def cmd_import(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(a: argparse.Namespace) -> int:
+    """``megovista export FORMAT LABELS OUT``: a label folder into LeRobot, EgoDex HDF5,
+    Foxglove MCAP or Rerun."""
+    from megovista_core.labels.exports import export_labels
+
+    options = {}
+    if a.task:
+        options["task"] = a.task
+    if a.image_every != 1:
+        options["image_every"] = a.image_every
+    summary = export_labels(a.format, Path(a.labels), Path(a.out), recording=a.recording, **options)
+    if a.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        extra = f", {summary['images']} MID images" if summary.get("images") else ""
+        print(f"{a.format}: {summary['frames']} frames{extra} -> {a.out}")
+    return 0
+
+
 def cmd_demo(a: argparse.Namespace) -> int:
     from megovista_core.demo import run_demo
 
@@ -190,6 +209,19 @@ def build_parser() -> argparse.ArgumentParser:
     im.add_argument("--size", type=_size, help="WxH of every imported camera (default: the source's)")
     im.add_argument("--json", action="store_true", help="print the report as JSON")
     im.set_defaults(func=cmd_import)
+
+    from megovista_core.labels.exports import FORMATS as EXPORT_FORMATS
+
+    x = sub.add_parser("export", help="export a label folder: lerobot | egodex-hdf5 | foxglove-mcap | rerun")
+    x.add_argument("format", choices=list(EXPORT_FORMATS))
+    x.add_argument("labels", help="a label folder (DESIGN 4.4)")
+    x.add_argument("out", help="lerobot: a folder; egodex-hdf5 / foxglove-mcap / rerun: the file")
+    x.add_argument("--recording", help="the episode's recording: MID intrinsics (egodex-hdf5) and "
+                                       "images (foxglove-mcap, rerun)")
+    x.add_argument("--image-every", type=int, default=1, help="every N-th MID image (with --recording)")
+    x.add_argument("--task", help="lerobot: the episode's task text")
+    x.add_argument("--json", action="store_true", help="print the summary as JSON")
+    x.set_defaults(func=cmd_export)
 
     d = sub.add_parser("demo", help="the main job on the embedded default (no servers)")
     d.add_argument("out", nargs="?", default="demo")

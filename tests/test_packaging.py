@@ -195,9 +195,10 @@ def test_core_library_imports_no_service_stack():
 
 def test_core_library_needs_only_core_dependencies():
     """Module-level imports of megovista_core come from the core `dependencies`; lazy ones from
-    the core, the `detect` plug-ins, or the --no-deps Aria reader."""
+    the core, the `detect` plug-ins, the `export` formats, or the --no-deps Aria reader."""
     groups = _declared()
-    core, detect = groups[""], groups.get("detect", set())
+    core = groups[""]
+    detect = groups.get("detect", set()) | groups.get("export", set())
     bad: dict[str, list[str]] = {}
     for imp in _third_party(("megovista_core",)):
         if imp.top in SERVICE_STACK:
