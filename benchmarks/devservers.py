@@ -68,6 +68,7 @@ class SeaweedServer:
     process: subprocess.Popen
     data_dir: Path
     own_dir: bool
+    ports: tuple[int, int, int, int] = (0, 0, 0, 0)  # master, volume, filer, s3
 
     def stop(self) -> None:
         if self.process.poll() is None:
@@ -82,8 +83,11 @@ class SeaweedServer:
             shutil.rmtree(self.data_dir, ignore_errors=True)
 
 
-def start_seaweedfs(data_dir: Path | None = None, timeout_s: float = 60.0) -> SeaweedServer:
-    """Start SeaweedFS on free ports and wait until its S3 gateway creates a bucket."""
+def start_seaweedfs(data_dir: Path | None = None, timeout_s: float = 60.0,
+                    ports: tuple[int, int, int, int] | None = None) -> SeaweedServer:
+    """Start SeaweedFS on free ports (or ``ports``: master, volume, filer, s3 — to restart a
+    stopped server where it was, with its ``data_dir``) and wait until its S3 gateway creates a
+    bucket."""
     import tempfile
 
     own = data_dir is None
@@ -98,7 +102,7 @@ def start_seaweedfs(data_dir: Path | None = None, timeout_s: float = 60.0) -> Se
                 used.update((p, p + 10000))
                 return p
 
-    master, volume, filer, s3 = pick(), pick(), pick(), pick()
+    master, volume, filer, s3 = ports or (pick(), pick(), pick(), pick())
     log = open(data_dir / "weed.log", "ab")
     # Each S3 bucket is a SeaweedFS collection, and the master grows 7 volumes for a new
     # collection by default: with a handful of live buckets a small server runs out of volume
@@ -109,10 +113,13 @@ def start_seaweedfs(data_dir: Path | None = None, timeout_s: float = 60.0) -> Se
     proc = subprocess.Popen(
         [weed_binary(), "server", f"-dir={data_dir}", "-ip=127.0.0.1", "-ip.bind=127.0.0.1",
          f"-master.port={master}", f"-volume.port={volume}", f"-filer.port={filer}", "-s3",
-         f"-s3.port={s3}", "-volume.max=128", "-master.volumeSizeLimitMB=64"],
+         f"-s3.port={s3}", "-volume.max=128", "-master.volumeSizeLimitMB=64",
+         # the Lance and Iceberg listeners default to fixed ports (9101, 8181): a second server
+         # on the machine (a fault test's own) would die on them
+         "-s3.port.lance=0", "-s3.port.iceberg=0"],
         cwd=data_dir, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     endpoint = f"http://127.0.0.1:{s3}"
-    server = SeaweedServer(endpoint, proc, data_dir, own)
+    server = SeaweedServer(endpoint, proc, data_dir, own, (master, volume, filer, s3))
     deadline = time.monotonic() + timeout_s
     probe = f"megovista-probe-{uuid.uuid4().hex[:8]}"
     last: Exception | None = None

@@ -46,6 +46,38 @@ def configure_logging(level: str = "INFO") -> None:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
 
+def check_bucket(settings: ServiceSettings) -> None:
+    """Before ``serve`` listens: the S3 bucket exists — created when missing if
+    ``create_bucket`` (the default), else (or when creating it fails) exit 2 naming the bucket
+    and the command that creates it."""
+    if not settings.store_url.startswith("s3://"):
+        return
+    from services.storage import ObjectNotFound, open_store
+
+    store = open_store(settings.store_url, endpoint_url=settings.s3_endpoint_url, region=settings.s3_region,
+                       access_key=settings.s3_access_key, secret_key=settings.s3_secret_key)
+    bucket = store.bucket  # type: ignore[attr-defined]
+    endpoint = f" --endpoint-url {settings.s3_endpoint_url}" if settings.s3_endpoint_url else ""
+    how = (f"create it (aws{endpoint} s3 mb s3://{bucket}) or start serve with "
+           "MEGOVISTA_CREATE_BUCKET=true")
+    try:
+        store.ping()
+        return
+    except ObjectNotFound:
+        pass
+    except Exception as e:
+        raise SystemExit(f"error: the object store {settings.store_url} does not answer "
+                         f"({type(e).__name__}: {e})") from None
+    if not settings.create_bucket:
+        raise SystemExit(f"error: the S3 bucket {bucket!r} does not exist; {how}")
+    try:
+        store.ensure_bucket()  # type: ignore[attr-defined]
+    except Exception as e:
+        raise SystemExit(f"error: the S3 bucket {bucket!r} does not exist and creating it failed "
+                         f"({type(e).__name__}: {e}); {how}") from None
+    logging.getLogger(__name__).warning("created the missing S3 bucket %s", bucket)
+
+
 def cmd_serve(a: argparse.Namespace) -> int:
     import uvicorn
 
@@ -61,6 +93,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
         from services.broker import CeleryDispatcher
         from services.context import build_context
 
+        check_bucket(settings)
         ctx, rec = build_context(settings, CeleryDispatcher.for_settings), None
     print(json.dumps({"listening": f"http://{a.host}:{a.port}", "embedded": bool(a.embedded),
                       "plan": list(ctx.plan.stages), "publication_rule": ctx.plan.publication_rule,

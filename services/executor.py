@@ -44,6 +44,7 @@ from services import orchestrator
 from services.context import ServiceContext
 from services.models import (ACTIVE_STATES, CANCELED, FAILED, QUEUED, RUN_TERMINAL, RUNNING, SUCCEEDED,
                              Episode, StageRun, utcnow)
+from services.redact import redact
 from services.storage import ObjectNotFound, keys
 
 log = logging.getLogger(__name__)
@@ -83,13 +84,25 @@ class Heartbeat:
         self.ctx, self.run_id, self.token, self.episode_id = ctx, run_id, token, episode_id
         self.fraction, self.message = 0.0, "running"
         self.abort: str | None = None
+        self._checked = time.monotonic()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, daemon=True, name=f"heartbeat-{run_id}")
 
     def progress(self, fraction: float, message: str = "") -> None:
-        """The stage's progress callback."""
+        """The stage's progress callback; it also looks at the episode's state (at most every
+        ``cancel_check_s``), so a cancel stops the stage at its next report, not its next beat."""
         self.fraction = max(0.0, min(1.0, float(fraction)))
         self.message = message or self.message
+        every = self.ctx.settings.cancel_check_s
+        if not self.abort and every > 0 and time.monotonic() - self._checked >= every:
+            self._checked = time.monotonic()
+            try:
+                with self.ctx.db.session() as s:
+                    state = s.scalar(select(Episode.state).where(Episode.id == self.episode_id))
+                if state == CANCELED:
+                    self.abort = "canceled"
+            except Exception:  # the heartbeat looks again
+                log.debug("cancel check of run %s failed", self.run_id, exc_info=True)
         if self.abort:
             raise StageAborted(self.abort)
 
@@ -238,6 +251,8 @@ def execute_stage(ctx: ServiceContext, episode_id: str, stage: str, owner: str |
         run = runs.get(stage)
         if ep is None or run is None or run.status in RUN_TERMINAL:
             return ExecResult(Outcome.NOOP)
+        if not orchestrator.drives(ctx, ep):  # another deployment's episode
+            return ExecResult(Outcome.NOOP, detail=f"episode plan {ep.plan} is not this worker's")
         if ep.state not in ACTIVE_STATES:
             if run.status == QUEUED:
                 run.status, run.message = CANCELED, f"episode {ep.state}"
@@ -311,23 +326,49 @@ def execute_stage(ctx: ServiceContext, episode_id: str, stage: str, owner: str |
         kind = "input" if isinstance(e, InputError) else "quality"
         return _failed(ctx, episode_id, stage, run_id, token, kind, str(e), _where(e))
     except (TransientError, OSError, OperationalError, ObjectNotFound) as e:
+        what = public_reason(e)
         if attempt >= ctx.settings.max_attempts:
             return _failed(ctx, episode_id, stage, run_id, token, "transient",
-                           f"{type(e).__name__}: {e} (after {attempt} attempts)", {})
+                           f"{what} (after {attempt} attempts)", {})
         delay = _backoff(ctx, attempt)
         retry_at = utcnow() + timedelta(seconds=delay)
         _record(ctx, run_id, token, status=QUEUED, dispatched_at=retry_at, lease_expires_at=None,
-                message=f"retrying in {delay:.0f} s: {type(e).__name__}: {e}"[:500],
-                error={"kind": "transient", "message": f"{type(e).__name__}: {e}"})
+                message=f"retrying in {delay:.0f} s: {what}"[:500],
+                error={"kind": "transient", "message": what})
+        _event(ctx, episode_id, "stage:retry", stage, {"attempt": attempt, "retry_in_s": delay, "reason": what})
         log.warning("stage %s of %s: transient %s, retry in %.0f s", stage, episode_id, e, delay)
         return ExecResult(Outcome.RETRY, retry_in_s=delay, detail=str(e))
     except Exception as e:  # a bug: fail visibly, never retry forever
+        # the traceback stays on the server: its log and an events row, never the API
         log.exception("stage %s of %s crashed", stage, episode_id)
-        return _failed(ctx, episode_id, stage, run_id, token, "internal", f"{type(e).__name__}: {e}",
-                       {"traceback": traceback.format_exc(limit=8)[-4000:]})
+        _event(ctx, episode_id, "stage:crashed", stage,
+               {"exception": type(e).__name__, "traceback": traceback.format_exc(limit=12)[-8000:]})
+        return _failed(ctx, episode_id, stage, run_id, token, "internal",
+                       f"internal error in stage {stage} ({type(e).__name__}); the server log has the details",
+                       {})
     finally:
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
+
+
+def public_reason(e: BaseException) -> str:
+    """What a transient error says to a client: its type and reason, no local paths (an
+    ``OSError`` shows its errno and strerror, not the file name)."""
+    if isinstance(e, OSError) and e.strerror:
+        return f"{type(e).__name__}: [Errno {e.errno}] {e.strerror}"
+    if isinstance(e, OperationalError):
+        return f"{type(e).__name__}: the database did not answer"
+    return redact(f"{type(e).__name__}: {e}")
+
+
+def _event(ctx: ServiceContext, episode_id: str, kind: str, stage: str, detail: dict) -> None:
+    try:
+        with ctx.db.session() as s:
+            ep = s.get(Episode, episode_id)
+            if ep is not None:
+                orchestrator.record_event(s, ep, kind, stage=stage, detail=detail)
+    except Exception:  # the database is what failed: the log has it
+        log.warning("could not record %s of %s/%s", kind, episode_id, stage, exc_info=True)
 
 
 def _where(e: InputError | QualityError) -> dict:

@@ -10,6 +10,12 @@ Finishing follows the plan's publication rule (:mod:`megovista_core.plan`): with
 the qc run's ``qc.json`` verdict decides between ``published`` and ``qc_failed``; without one,
 the last stage's success publishes. A publication is counted once: the final
 ``running -> published`` update is conditional, so a duplicate finisher changes nothing.
+
+A process drives only the episodes of its own plan (:func:`drives`: the episode's recorded
+``plan`` equals the context's): two deployments over one database — a head-only, ungated one
+and the full, QC-gated one — never advance, finish or publish each other's episodes, so an
+episode committed under a plan with ``qc`` can only be published by a process whose plan runs
+(and obeys) ``qc``. A restart adopts the current plan, but never drops a ``qc`` stage.
 """
 
 from __future__ import annotations
@@ -64,6 +70,11 @@ class Outbox:
             except Exception:  # best effort
                 log.warning("revoking %d messages failed", len(self.revoke), exc_info=True)
         self.stages.clear(), self.webhooks.clear(), self.revoke.clear()
+
+
+def drives(ctx: ServiceContext, ep: Episode) -> bool:
+    """True when ``ctx`` runs ``ep``'s plan (an episode is driven only under its own plan)."""
+    return list(ep.plan or []) == list(ctx.plan.stages)
 
 
 def record_event(s: Session, ep: Episode, kind: str, stage: str | None = None,
@@ -131,7 +142,7 @@ def advance(ctx: ServiceContext, episode_id: str) -> list[str]:
     complete = False
     with ctx.db.session() as s:
         ep = s.get(Episode, episode_id)
-        if ep is None or ep.state not in ACTIVE_STATES:
+        if ep is None or ep.state not in ACTIVE_STATES or not drives(ctx, ep):
             return []
         sent = _claim_ready(s, ctx, ep, outbox)
         runs = runs_of(s, episode_id)
@@ -151,9 +162,11 @@ def finish(ctx: ServiceContext, episode_id: str) -> str | None:
     """
     with ctx.db.session() as s:
         ep = s.get(Episode, episode_id)
-        if ep is None or ep.state not in ACTIVE_STATES:
+        if ep is None or ep.state not in ACTIVE_STATES or not drives(ctx, ep):
             return None
         runs = runs_of(s, episode_id)
+        if not all(runs.get(n) is not None and runs[n].status == SUCCEEDED for n in ctx.plan.stages):
+            return None
         if ctx.plan.publication_rule == RULE_QC_VERDICT:
             qc = _record_qc(ctx, s, ep, runs[QC_STAGE])
             verdict = qc.effective_verdict
@@ -289,6 +302,11 @@ def restart(ctx: ServiceContext, episode_id: str, from_stage: str | None = None,
                            "before a restart", field="state")
         if ep.recording_key is None:
             raise Conflict(f"episode {ep.id} was never committed; nothing to restart", field="state")
+        if QC_STAGE in (ep.plan or []) and ctx.plan.publication_rule != RULE_QC_VERDICT:
+            raise Conflict(f"episode {ep.id} was committed under a QC-gated plan; this deployment's "
+                           f"plan ({', '.join(ctx.plan.stages)}) has no qc stage, so a restart here "
+                           "would publish unchecked labels", field="plan", rule="only a qc pass publishes")
+        ep.plan = list(ctx.plan.stages)
         runs = runs_of(s, episode_id)
         if from_stage is None:
             from_stage = next((n for n in ctx.plan.stages
@@ -338,6 +356,9 @@ def override_qc(ctx: ServiceContext, episode_id: str, verdict: str, reason: str,
         if qc is None or ep.state not in (QC_FAILED, PUBLISHED):
             raise Conflict(f"episode {ep.id} has no QC verdict to override (state {ep.state})",
                            field="state")
+        if not drives(ctx, ep):
+            raise Conflict(f"episode {ep.id} was processed under the plan {', '.join(ep.plan or [])}; "
+                           f"this deployment runs {', '.join(ctx.plan.stages)}", field="plan")
         qc.override_verdict, qc.override_reason = verdict, reason.strip()
         qc.override_by, qc.override_at = key_id, utcnow()
         record_event(s, ep, "qc:override", detail={"verdict": verdict, "reason": reason.strip(),

@@ -69,13 +69,31 @@ def qc_summary(s: Session, project: str, since: dt.datetime | None = None, until
     step = dt.timedelta(hours=1) if bucket == "hour" else dt.timedelta(days=1)
     through: dict[str, dict[str, int]] = {}
     if ids:
-        for kind, at in s.execute(select(Event.kind, Event.at).where(
+        # episodes, not events: each episode counts once as queued (its first commit) and once
+        # under its current final state (at its latest move into it) — a re-run that fails
+        # again, or a restart that publishes again, is still one episode
+        state_of = {e.id: e.state for e in episodes}
+        first_queued: dict[str, dt.datetime] = {}
+        last_final: dict[str, dt.datetime] = {}
+        for eid, kind, at in s.execute(select(Event.episode_id, Event.kind, Event.at).where(
                 Event.episode_id.in_(ids), Event.kind.in_(("state:published", "state:failed",
                                                            "state:qc_failed", "state:queued")))):
-            start = _floor(at, step)
-            row = through.setdefault(start.isoformat() + "Z", {"queued": 0, "published": 0, "failed": 0,
-                                                               "qc_failed": 0})
-            row[kind.split(":", 1)[1]] += 1
+            state = kind.split(":", 1)[1]
+            if state == "queued":
+                if eid not in first_queued or at < first_queued[eid]:
+                    first_queued[eid] = at
+            elif state == state_of.get(eid) and (eid not in last_final or at > last_final[eid]):
+                last_final[eid] = at
+
+        def add(at: dt.datetime, what: str) -> None:
+            row = through.setdefault(_floor(at, step).isoformat() + "Z",
+                                     {"queued": 0, "published": 0, "failed": 0, "qc_failed": 0})
+            row[what] += 1
+
+        for eid, at in first_queued.items():
+            add(at, "queued")
+        for eid, at in last_final.items():
+            add(at, state_of[eid])
     latencies = [(e.started_at - e.committed_at).total_seconds() for e in episodes
                  if e.started_at is not None and e.committed_at is not None]
     return {

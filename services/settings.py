@@ -39,9 +39,15 @@ class ServiceSettings:
             folder (``mano_dir``), a FoundationStereo export (``stereo_onnx``), an ego-aware
             detector (``hand_detector_onnx``); ``MEGOVISTA_PLUGINS=mano_dir=/models/mano,...``.
             Hashed by content into the stages' keys and recorded in their manifests.
-        lease_ttl_s: a stage run's lease lasts this long without a heartbeat.
+        lease_ttl_s: a stage run's lease lasts this long without a heartbeat; with
+            ``reconcile_interval_s`` it bounds the recovery of a killed worker's run
+            (``lease_ttl_s + reconcile_interval_s``, 40 s by default).
         heartbeat_s: period of the running task's heartbeat (lease renewal, progress, cancel).
-        reconcile_interval_s: period of the reconciler (beat).
+        cancel_check_s: a stage's progress reports look at the episode's state at most this
+            often, so a cancel stops a running stage within about this long (0: heartbeat only).
+        reconcile_interval_s: period of the reconciler (beat, and every worker's own timer).
+        worker_reconcile: fleet workers run the reconciler themselves every
+            ``reconcile_interval_s`` (a fleet without beat still heals).
         resend_after_s: a queued run not started after this long is re-sent.
         visibility_timeout_s: Redis visibility timeout; must exceed the longest stage.
         max_attempts: a stage run is failed after this many starts (worker losses, retries).
@@ -50,6 +56,17 @@ class ServiceSettings:
         cache_max_bytes: the recording cache is pruned (least recently used first) above this.
         max_part_bytes: largest upload part accepted.
         max_upload_bytes: largest recording accepted.
+        project_max_uploading: most open (``uploading``) episodes per project.
+        project_max_upload_bytes: most bytes in flight per project (declared sizes of open
+            uploads, or the bytes they received when larger or undeclared).
+        upload_expiry_s: an upload idle (no part, input or init) this long is canceled by the
+            reconciler and its parts deleted.
+        rate_limit_per_s, rate_limit_burst: requests per second (a token bucket per API key and
+            API process) and the bucket's size; 0 disables. Above it: 429 with Retry-After.
+        metrics_token: a bearer token for ``/metrics`` (fleet-wide numbers, for Prometheus);
+            an admin-scoped API key sees its own project's numbers. ``None``: only admin keys.
+        create_bucket: ``megovista serve`` creates the S3 bucket when missing (else it refuses
+            to start, naming the bucket).
         validate_decode: how much of a recording ``commit`` decodes (``sample`` or ``all``).
         embedded_workers: in-process worker threads (embedded mode).
         webhook_timeout_s: timeout of one webhook call.
@@ -68,9 +85,11 @@ class ServiceSettings:
     graph: str | None = None
     allow_ungated_publish: bool = False
     plugins: tuple[tuple[str, str], ...] = ()
-    lease_ttl_s: float = 120.0
-    heartbeat_s: float = 15.0
-    reconcile_interval_s: float = 30.0
+    lease_ttl_s: float = 30.0
+    heartbeat_s: float = 5.0
+    cancel_check_s: float = 1.0
+    reconcile_interval_s: float = 10.0
+    worker_reconcile: bool = True
     resend_after_s: float = 1800.0
     visibility_timeout_s: int = 6 * 3600
     max_attempts: int = 5
@@ -78,7 +97,14 @@ class ServiceSettings:
     work_dir: Path = field(default_factory=lambda: Path(tempfile.gettempdir()) / "megovista-work")
     cache_max_bytes: int = 50 * 1024 ** 3
     max_part_bytes: int = 256 * 1024 * 1024
-    max_upload_bytes: int = 200 * 1024 ** 3
+    max_upload_bytes: int = 20 * 1024 ** 3
+    project_max_uploading: int = 100
+    project_max_upload_bytes: int = 200 * 1024 ** 3
+    upload_expiry_s: float = 24 * 3600.0
+    rate_limit_per_s: float = 20.0
+    rate_limit_burst: int = 200
+    metrics_token: str | None = None
+    create_bucket: bool = True
     validate_decode: str = "sample"
     embedded_workers: int = 1
     webhook_timeout_s: float = 10.0

@@ -10,7 +10,10 @@ a file that is not a valid recording fails the episode at commit with the valida
 a garbage line) is refused at commit with the upload left open, so a corrected input can be sent.
 A committed file whose sha256, stage parameters, user inputs and plan equal those of an episode
 of the same project that has not failed or been canceled is not processed again: the new
-episode becomes a pointer (``duplicate_of``) to the first. (Across projects nothing is shared,
+episode becomes a pointer (``duplicate_of``) to the first. The plan compared is the one the
+committing process runs, and the plan fixes the gate policy (a plan with ``qc`` publishes only
+on its verdict), so an upload to the QC-gated plan never points at an episode published under
+an ungated one. (Across projects nothing is shared,
 so a key cannot learn what another project uploaded.)
 """
 
@@ -23,12 +26,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
-from sqlalchemy import select
+from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
 
 from megovista_core.errors import InputError
 from megovista_core.recording.validate import validate_recording
-from services import orchestrator
+from services import limits, orchestrator
 from services.context import ServiceContext
 from services.models import (CANCELED, FAILED, QUEUED, UPLOADING, Episode, UploadPart, utcnow)
 from services.orchestrator import Conflict, record_event, set_state
@@ -78,6 +81,7 @@ def create_episode(ctx: ServiceContext, project: str, key_id: str | None, req: N
                     (req.size_bytes and ep.expected_size and req.size_bytes != ep.expected_size):
                 raise Conflict("idempotency_key was used for a different file", field="idempotency_key")
             return ep, False
+    limits.check_new_upload(ctx, project, req.size_bytes)  # 429 beyond the project's quota
     ep = Episode(project=project, name=req.name[:300], meta=dict(req.metadata or {}), state=UPLOADING,
                  idempotency_key=req.idempotency_key, expected_size=req.size_bytes, expected_sha256=sha,
                  params=dict(req.params or {}), plan=list(ctx.plan.stages), webhook_url=req.webhook_url,
@@ -97,6 +101,12 @@ def create_episode(ctx: ServiceContext, project: str, key_id: str | None, req: N
     return ep, True
 
 
+def _touch(s, episode_id: str) -> None:
+    """Mark an upload active (its idle time, for the expiry of abandoned uploads, restarts)."""
+    s.execute(update(Episode).where(Episode.id == episode_id).values(updated_at=utcnow())
+              .execution_options(synchronize_session=False))
+
+
 def _require_uploading(ep: Episode) -> None:
     if ep.state != UPLOADING:
         raise Conflict(f"episode {ep.id} is {ep.state}; parts are accepted only while uploading",
@@ -114,14 +124,18 @@ def put_part(ctx: ServiceContext, ep: Episode, number: int, chunks: Iterable[byt
     if not 1 <= number <= MAX_PARTS:
         raise InputError(f"part number must be in 1..{MAX_PARTS}", field="n")
     want = _check_sha(sha256, "X-Part-Sha256")
+    budget, rule = limits.part_budget(ctx, ep, number)
     h = hashlib.sha256()
     size = 0
     with tempfile.SpooledTemporaryFile(max_size=16 << 20, dir=_tmp(ctx)) as f:
         for chunk in chunks:
             size += len(chunk)
-            if size > ctx.settings.max_part_bytes:
-                raise InputError(f"part larger than {ctx.settings.max_part_bytes} bytes", field="n",
-                                 rule="max_part_bytes")
+            if size > budget:
+                if rule == "project_max_upload_bytes":
+                    raise limits.QuotaExceeded(f"part {number} exceeds the project's quota of bytes in "
+                                               "open uploads", field="n", rule=rule)
+                raise InputError(f"part {number} is larger than the {budget} bytes left under {rule}",
+                                 field="n", rule=rule)
             h.update(chunk)
             f.write(chunk)
         if size == 0:
@@ -136,6 +150,7 @@ def put_part(ctx: ServiceContext, ep: Episode, number: int, chunks: Iterable[byt
     with ctx.db.session() as s:
         part = s.merge(UploadPart(episode_id=ep.id, number=number, size_bytes=size, sha256=digest,
                                   key=key, received_at=utcnow()))
+        _touch(s, ep.id)
     return part
 
 
@@ -177,6 +192,7 @@ def put_input(ctx: ServiceContext, ep: Episode, name: str, chunks: Iterable[byte
     with ctx.db.session() as s:
         e = s.get(Episode, ep.id)
         e.inputs = {**(e.inputs or {}), name: entry}
+        e.updated_at = utcnow()
         record_event(s, e, "input", detail={"name": name, "sha256": digest, "size_bytes": size})
     return {"name": name, **entry}
 
@@ -268,6 +284,7 @@ def commit(ctx: ServiceContext, ep: Episode, size_bytes: int | None = None,
             ctx.store.delete_prefix(keys.parts_prefix(ep.id))
             raise
         _check_inputs(ctx, ep, path, Path(tmp))  # a bad input leaves the upload open
+        ep.plan = list(ctx.plan.stages)  # the plan it will run under (the gate policy with it)
         with ctx.db.session() as s:
             candidates = s.scalars(select(Episode).where(
                 Episode.project == ep.project, Episode.sha256 == digest, Episode.id != ep.id,
@@ -280,6 +297,7 @@ def commit(ctx: ServiceContext, ep: Episode, size_bytes: int | None = None,
     with ctx.db.session() as s:
         e = s.get(Episode, ep.id)
         e.size_bytes, e.sha256, e.committed_at = total, digest, now
+        e.plan = list(ctx.plan.stages)
         e.recording_summary = {**summary.to_dict(), "path": keys.recording_key(ep.id)}
         if original is not None:
             e.duplicate_of = original.id

@@ -14,6 +14,7 @@ from sqlalchemy.orm import Session
 
 from services.context import ServiceContext
 from services.models import Episode, QcResult, StageRun, UploadPart
+from services.redact import public_error, redact
 
 
 def iso(t: dt.datetime | None) -> str | None:
@@ -39,11 +40,11 @@ def resolve(s: Session, ep: Episode) -> Episode:
 
 def stage_view(run: StageRun) -> dict[str, Any]:
     return {"name": run.stage, "status": run.status, "progress": round(run.progress, 1),
-            "message": run.message, "attempt": run.attempt, "input_hash": run.input_hash,
+            "message": redact(run.message), "attempt": run.attempt, "input_hash": run.input_hash,
             "artifact_key": run.artifact_key, "reused": run.reused, "queued_at": iso(run.dispatched_at),
             "started_at": iso(run.started_at), "finished_at": iso(run.finished_at),
             "wall_time_s": run.wall_time_s, "peak_rss_bytes": run.peak_rss_bytes,
-            "heartbeat_at": iso(run.heartbeat_at), "error": run.error, "summary": run.summary}
+            "heartbeat_at": iso(run.heartbeat_at), "error": public_error(run.error), "summary": run.summary}
 
 
 def qc_view(qc: QcResult | None) -> dict[str, Any] | None:
@@ -58,16 +59,19 @@ def qc_view(qc: QcResult | None) -> dict[str, Any] | None:
 
 
 def episode_view(ctx: ServiceContext, s: Session, ep: Episode, full: bool = True) -> dict[str, Any]:
-    """The API's episode object (a deduplicated upload shows its original's processing)."""
+    """The API's episode object (a deduplicated upload shows its original's processing: state,
+    stages, QC, labels; its own name, metadata, ``created_at`` and ``committed_at``, and
+    ``finished_at``/``published_at`` no earlier than its own commit)."""
     requested = ep
     ep = resolve(s, ep)
     out: dict[str, Any] = {
         "id": requested.id, "project": ep.project, "name": requested.name, "metadata": requested.meta,
         "state": ep.state, "duplicate_of": requested.duplicate_of, "sha256": ep.sha256,
         "size_bytes": ep.size_bytes, "created_at": iso(requested.created_at),
-        "committed_at": iso(ep.committed_at), "started_at": iso(ep.started_at),
-        "finished_at": iso(ep.finished_at), "published_at": iso(ep.published_at),
-        "publish_count": ep.publish_count, "last_error": ep.last_error, "plan": ep.plan,
+        "committed_at": iso(requested.committed_at), "started_at": iso(ep.started_at),
+        "finished_at": iso(_not_before(ep.finished_at, requested.committed_at)),
+        "published_at": iso(_not_before(ep.published_at, requested.committed_at)),
+        "publish_count": ep.publish_count, "last_error": public_error(ep.last_error), "plan": ep.plan,
         "inputs": {k: {"sha256": v.get("sha256"), "size_bytes": v.get("size_bytes")}
                    for k, v in (ep.inputs or {}).items()},
     }
@@ -93,6 +97,14 @@ def episode_view(ctx: ServiceContext, s: Session, ep: Episode, full: bool = True
                          "bytes_received": sum(p.size_bytes for p in parts),
                          "max_part_bytes": ctx.settings.max_part_bytes}
     return out
+
+
+def _not_before(t: dt.datetime | None, floor: dt.datetime | None) -> dt.datetime | None:
+    """A duplicate finished (was published) when its original did, or at its own commit when
+    the original had already finished: never before it existed."""
+    if t is None or floor is None:
+        return t
+    return max(t, floor)
 
 
 def _secs(a: dt.datetime | None, b: dt.datetime | None) -> float | None:

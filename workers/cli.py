@@ -36,6 +36,10 @@ def cmd_worker(a: argparse.Namespace) -> int:
             "queue(s) %s name no stage of the plan (%s); they stay empty until such a stage "
             "is registered", ", ".join(unknown), ", ".join(plan.stages))
     app = make_celery(settings, plan)
+    if settings.worker_reconcile:
+        from workers.tasks import install_worker_reconciler
+
+        install_worker_reconciler(app, settings, plan)
     argv = ["worker", "-Q", queues, "--concurrency", str(a.concurrency), "--loglevel", a.log_level,
             "--prefetch-multiplier", "1", "--without-gossip", "--without-mingle"]
     if a.hostname:

@@ -12,7 +12,7 @@ from megovista_core.errors import InputError, TransientError
 from services.api.dashboard import DASHBOARD_HTML
 from services.api.routes import episodes, health, labels, qc
 from services.context import ServiceContext
-from services.metrics import make_registry
+from services.limits import QuotaExceeded, RateLimiter, retry_after_header
 from services.orchestrator import Conflict
 
 log = logging.getLogger(__name__)
@@ -28,7 +28,19 @@ def create_app(ctx: ServiceContext) -> FastAPI:
     app = FastAPI(title="MEgoVista", version=__version__,
                   description="Upload head-mounted recordings; get QC-gated head and hand labels.")
     app.state.ctx = ctx
-    app.state.metrics = make_registry(ctx)
+    app.state.limiter = RateLimiter(ctx.settings.rate_limit_per_s, ctx.settings.rate_limit_burst)
+
+    @app.exception_handler(QuotaExceeded)
+    async def _quota(_r: Request, e: QuotaExceeded) -> JSONResponse:
+        return JSONResponse(_error_body(e), status_code=429,
+                            headers={"Retry-After": retry_after_header(e.retry_after_s)})
+
+    @app.exception_handler(Exception)
+    async def _internal(r: Request, e: Exception) -> JSONResponse:
+        # the traceback goes to the server log, never into a response
+        log.exception("%s %s failed", r.method, r.url.path)
+        return JSONResponse({"detail": {"message": "internal error; the server log has the details",
+                                        "kind": "internal"}}, status_code=500)
 
     @app.exception_handler(Conflict)
     async def _conflict(_r: Request, e: Conflict) -> JSONResponse:

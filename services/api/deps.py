@@ -8,6 +8,7 @@ from fastapi import Depends, HTTPException, Request
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 
 from services.auth import Principal, authenticate
+from services.limits import retry_after_header
 from services.context import ServiceContext
 
 _bearer = HTTPBearer(auto_error=False)
@@ -21,13 +22,21 @@ def get_ctx(request: Request) -> ServiceContext:
 CtxDep = Annotated[ServiceContext, Depends(get_ctx)]
 
 
-def _principal(ctx: CtxDep, bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+def presented_key(bearer: HTTPAuthorizationCredentials | None, header: str | None) -> str | None:
+    return bearer.credentials if bearer is not None else header
+
+
+def _principal(request: Request, ctx: CtxDep,
+               bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
                header: Annotated[str | None, Depends(_header)]) -> Principal:
-    key = bearer.credentials if bearer is not None else header
-    p = authenticate(ctx.db, key)
+    p = authenticate(ctx.db, presented_key(bearer, header))
     if p is None:
         raise HTTPException(401, "missing, unknown or revoked API key",
                             headers={"WWW-Authenticate": "Bearer"})
+    wait = request.app.state.limiter.take(p.key_id)
+    if wait is not None:
+        raise HTTPException(429, f"rate limit of this key exceeded ({ctx.settings.rate_limit_per_s:g}/s); "
+                                 "retry later", headers={"Retry-After": retry_after_header(wait)})
     return p
 
 
@@ -46,3 +55,6 @@ def require(scope: str) -> Callable[..., Principal]:
 Uploader = Annotated[Principal, Depends(require("upload"))]
 Reader = Annotated[Principal, Depends(require("read"))]
 Reviewer = Annotated[Principal, Depends(require("review"))]
+Admin = Annotated[Principal, Depends(require("admin"))]
+Bearer = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+KeyHeader = Annotated[str | None, Depends(_header)]

@@ -28,6 +28,10 @@ def parts_prefix(episode_id: str) -> str:
     return f"uploads/{episode_id}/"
 
 
+def inputs_prefix(episode_id: str) -> str:
+    return f"inputs/{episode_id}/"
+
+
 def input_key(episode_id: str, name: str) -> str:
     return f"inputs/{episode_id}/{name}"
 

@@ -12,7 +12,9 @@ not depend on how long the core's head, depth or hand stages take on a tiny epis
 ``motion`` its deviation from g, ``qc`` a gate on both with a threshold parameter. Two
 parameters exist for failure injection: ``brightness.hold_s`` keeps the stage running (while
 reporting progress) so a test can kill or cancel it; ``brightness.fail`` raises an
-``InputError`` or a ``QualityError``; ``brightness.transient_marker`` raises a
+``InputError`` or a ``QualityError`` (``input``, ``quality``), crashes with a bug deep in a
+helper whose message names a local file (``crash``), or finds its scratch disk full
+(``nospace``: ``OSError(ENOSPC)`` on a file of its work folder, as a full disk does); ``brightness.transient_marker`` raises a
 ``TransientError`` once (the marker file remembers it across processes). ``brightness`` also
 reads an optional uploaded user input ``marks`` (JSON Lines of ``{"timestamp_ns": ..}``, each
 a MID frame of the recording — checked at commit) and counts the frames it marks; ``qc``'s
@@ -56,7 +58,7 @@ MARKS = UserInput(name="marks", kind="file", source="upload", help="frames to co
 @dataclass(frozen=True, kw_only=True)
 class BrightnessParams(Params):
     hold_s: float = 0.0
-    fail: str = ""  # "", "input" or "quality"
+    fail: str = ""  # "", "input", "quality", "crash" or "nospace"
     transient_marker: str = ""  # a path: the first run creates it and raises TransientError
 
 
@@ -74,6 +76,13 @@ def brightness(params: BrightnessParams, inputs: StageInputs, workdir: Path, pro
         raise InputError("injected input error", topic="/cam/mid", field="data", rule="test")
     if params.fail == "quality":
         raise QualityError("injected quality error")
+    if params.fail == "crash":
+        _buggy_helper(workdir)
+    if params.fail == "nospace":
+        import errno
+        import os
+
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(workdir / "brightness.csv"))
     t_end = time.monotonic() + params.hold_s
     while time.monotonic() < t_end:
         progress(0.5 + 0.5 * (1 - (t_end - time.monotonic()) / max(params.hold_s, 1e-9)), "holding")
@@ -82,6 +91,11 @@ def brightness(params: BrightnessParams, inputs: StageInputs, workdir: Path, pro
     marked = len(inputs.user["marks"].read_text().splitlines()) if "marks" in inputs.user else 0
     return StageResult(["brightness.csv"], {"frames": len(rows), "marked": marked,
                                             "mean": float(np.mean([m for _, m in rows]))})
+
+
+def _buggy_helper(workdir: Path) -> None:
+    table = {str(workdir / "lookup.json"): 1}
+    raise KeyError(f"no entry {workdir / 'missing.json'} in {sorted(table)}")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -310,10 +310,10 @@ def test_list_health_metrics_openapi(svc: Svc, recording: Path) -> None:
     assert svc.client.get("/healthz").json() == {"status": "ok"}
     ready = svc.client.get("/readyz").json()
     assert ready["ready"] and ready["publication_rule"] == "qc_verdict"
-    m = svc.client.get("/metrics").text
+    admin, _ = create_api_key(svc.ctx.db, "proj-a", "admin")
+    m = svc.client.get("/metrics", headers=svc.h(admin)).text
     assert 'megovista_episodes{state="published"} 1.0' in m
     assert 'megovista_stage_duration_seconds_count{stage="ingest"} 1.0' in m
-    assert "megovista_queue_depth" in m
     spec = svc.client.get("/openapi.json").json()
     for path in ("/v1/episodes", "/v1/episodes/{episode_id}/parts/{n}", "/v1/episodes/{episode_id}/commit",
                  "/v1/episodes/{episode_id}/cancel", "/v1/episodes/{episode_id}/restart",

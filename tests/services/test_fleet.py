@@ -58,7 +58,8 @@ def fleet(pg_url: str, redis_broker: tuple[str, str], s3_endpoint: str,
         database_url=pg_url, store_url=f"s3://{bucket}/svc", s3_endpoint_url=s3_endpoint,
         s3_access_key="megovista", s3_secret_key="megovista", broker_url=broker, redis_key_prefix=prefix,
         graph=GRAPH_PATH, heartbeat_s=0.3, lease_ttl_s=3.0, reconcile_interval_s=1.0, resend_after_s=30.0,
-        retry_backoff_s=0.5, visibility_timeout_s=3600, work_dir=work / "api")
+        retry_backoff_s=0.5, visibility_timeout_s=3600, work_dir=work / "api",
+        metrics_token="fleet-metrics-token")
     ctx = build_context(settings, CeleryDispatcher.for_settings, create_bucket=True)
     local = LocalFleet(settings.with_(work_dir=work / "workers"), work / "logs")
     f = Fleet(ctx, local)
@@ -105,7 +106,8 @@ def test_parts_out_of_order_with_a_resent_part_reach_published(fleet: Fleet, rec
     assert str(os.getpid()) not in owners
     ready = fleet.client.get("/readyz").json()
     assert ready["ready"], ready
-    m = fleet.client.get("/metrics").text
+    assert fleet.client.get("/metrics").status_code == 401
+    m = fleet.client.get("/metrics", headers=fleet.h("fleet-metrics-token")).text
     assert 'megovista_queue_depth{queue="brightness"}' in m
 
 
