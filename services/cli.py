@@ -44,6 +44,9 @@ def _settings(a: argparse.Namespace) -> ServiceSettings:
 def configure_logging(level: str = "INFO") -> None:
     logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    # clients that log whole URLs (a webhook's token) or signing material at INFO/DEBUG
+    for noisy in ("httpx", "httpcore", "botocore", "boto3", "s3transfer", "urllib3"):
+        logging.getLogger(noisy).setLevel(max(logging.WARNING, logging.getLogger().level))
 
 
 def check_bucket(settings: ServiceSettings) -> None:

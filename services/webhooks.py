@@ -40,6 +40,14 @@ def enqueue(s: Session, ep: Episode, event: str) -> int | None:
     return d.id
 
 
+def _for_log(url: str) -> str:
+    """A webhook URL without its query and user info (hooks often carry a token there)."""
+    from urllib.parse import urlsplit
+
+    u = urlsplit(url)
+    return f"{u.scheme}://{u.hostname or ''}{':' + str(u.port) if u.port else ''}{u.path}"
+
+
 def deliver(ctx: "ServiceContext", delivery_id: int | None) -> float | None:
     """One delivery attempt.
 
@@ -75,7 +83,7 @@ def deliver(ctx: "ServiceContext", delivery_id: int | None) -> float | None:
         if not ok:
             error = f"HTTP {code}"
     except httpx.HTTPError as e:
-        ok, error = False, f"{type(e).__name__}: {e}"
+        ok, error = False, f"{type(e).__name__}: {str(e).replace(url, _for_log(url))}"
     delay = min(600.0, 2.0 ** (attempt - 1))
     with ctx.db.session() as s:
         d = s.get(WebhookDelivery, delivery_id)
@@ -85,7 +93,8 @@ def deliver(ctx: "ServiceContext", delivery_id: int | None) -> float | None:
             return None
         if attempt >= MAX_ATTEMPTS:
             d.status, d.next_attempt_at = "failed", None
-            log.warning("webhook %s to %s given up after %d attempts: %s", delivery_id, url, attempt, error)
+            log.warning("webhook %s to %s given up after %d attempts: %s", delivery_id, _for_log(url), attempt,
+                        error)
             return None
         d.next_attempt_at = utcnow() + dt.timedelta(seconds=delay)
     return delay
