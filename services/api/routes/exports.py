@@ -16,9 +16,8 @@ import zipfile
 from pathlib import Path
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Query
+from fastapi import APIRouter, BackgroundTasks, HTTPException, Query
 from fastapi.responses import FileResponse
-from starlette.background import BackgroundTask
 
 from megovista_core.errors import InputError
 from megovista_core.labels.exports import FORMATS, check_available, export_format, export_labels
@@ -42,7 +41,7 @@ def _zip_folder(folder: Path, dest: Path) -> None:
             responses={200: {"content": {"application/octet-stream": {}, "application/zip": {}}},
                        409: {"description": "not published yet"},
                        501: {"description": "the export's library is not installed on the server"}})
-def export(episode_id: str, fmt: str, ctx: CtxDep, p: Reader,
+def export(episode_id: str, fmt: str, ctx: CtxDep, p: Reader, cleanup: BackgroundTasks,
            with_recording: Annotated[bool, Query(description="include the MID images / intrinsics "
                                                              "(fetches the recording)")] = False,
            image_every: Annotated[int, Query(ge=1, le=1000, description="every N-th MID image")] = 1,
@@ -83,5 +82,5 @@ def export(episode_id: str, fmt: str, ctx: CtxDep, p: Reader,
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return FileResponse(path, media_type=f.media_type, filename=path.name,
-                        background=BackgroundTask(shutil.rmtree, tmp, ignore_errors=True))
+    cleanup.add_task(shutil.rmtree, tmp, ignore_errors=True)  # once the file is sent
+    return FileResponse(path, media_type=f.media_type, filename=path.name)
