@@ -544,10 +544,26 @@ def _open_checked(path: Path) -> IO[bytes]:
         if end[-8:] != _MAGIC or opcode != Opcode.FOOTER or length != FOOTER_SIZE - 9:
             raise _truncated(where, size)
         stream.seek(0, io.SEEK_SET)
-        return stream
+        return _Bounded(stream, size)  # type: ignore[return-value]
     except BaseException:
         stream.close()
         raise
+
+
+class _Bounded:
+    """A file whose reads never ask for more than is left in it: a corrupt length field (a
+    record of 2**40 bytes in a 1 MB file) then reads short and is reported as corrupt, instead
+    of allocating the length it claims (found by tests/recording/test_fuzz.py)."""
+
+    def __init__(self, stream: IO[bytes], size: int) -> None:
+        self._stream, self._size = stream, size
+
+    def read(self, n: int = -1) -> bytes:
+        left = max(0, self._size - self._stream.tell())
+        return self._stream.read(left if n is None or n < 0 else min(n, left))
+
+    def __getattr__(self, name: str):  # seek, tell, close, seekable, ...
+        return getattr(self._stream, name)
 
 
 def _truncated(where: str, size: int) -> InputError:

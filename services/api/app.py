@@ -5,12 +5,13 @@ from __future__ import annotations
 import logging
 
 from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse
 
 from megovista_core import __version__
 from megovista_core.errors import InputError, TransientError
 from services.api.dashboard import DASHBOARD_HTML
-from services.api.routes import episodes, exports, health, labels, qc
+from services.api.routes import episodes, health, labels, qc
 from services.context import ServiceContext
 from services.limits import QuotaExceeded, RateLimiter, retry_after_header
 from services.orchestrator import Conflict
@@ -35,6 +36,14 @@ def create_app(ctx: ServiceContext) -> FastAPI:
         return JSONResponse(_error_body(e), status_code=429,
                             headers={"Retry-After": retry_after_header(e.retry_after_s)})
 
+    @app.exception_handler(RequestValidationError)
+    async def _invalid_request(_r: Request, e: RequestValidationError) -> JSONResponse:
+        # FastAPI's own handler echoes the input and fails (500) on a body that is not UTF-8
+        # (found by tests/services/test_api_fuzz.py); the location, message and type suffice
+        return JSONResponse({"detail": [{"loc": [str(x) for x in err.get("loc", ())],
+                                         "msg": str(err.get("msg", "")), "type": str(err.get("type", ""))}
+                                        for err in e.errors()]}, status_code=422)
+
     @app.exception_handler(Exception)
     async def _internal(r: Request, e: Exception) -> JSONResponse:
         # the traceback goes to the server log, never into a response
@@ -54,7 +63,7 @@ def create_app(ctx: ServiceContext) -> FastAPI:
     async def _transient(_r: Request, e: TransientError) -> JSONResponse:
         return JSONResponse({"detail": {"message": str(e)}}, status_code=503, headers={"Retry-After": "5"})
 
-    for r in (episodes.router, labels.router, exports.router, qc.router, health.router):
+    for r in (episodes.router, labels.router, qc.router, health.router):
         app.include_router(r)
 
     @app.get("/dashboard", response_class=HTMLResponse, include_in_schema=False)
