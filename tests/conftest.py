@@ -26,3 +26,16 @@ def tiny_episode(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def mid_camera() -> KannalaBrandt:
     """The simulator's 190° MID fisheye at 800×800."""
     return make_device(0, 800, 800, ("mid", "left", "right"), True).calibration.mid.model
+
+
+# Fixtures that start or need the real servers (tests/services/conftest.py).
+SERVER_FIXTURES = {"pg_url", "pg_databases", "redis_broker", "s3_endpoint", "s3_bucket"}
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """A test on the real servers is ``servers`` and ``slow``: ``pytest -m "not slow"`` (the
+    quick tier of the README) needs no server and no long run."""
+    for item in items:
+        if SERVER_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.servers)
+            item.add_marker(pytest.mark.slow)

@@ -16,9 +16,10 @@ def split(data: bytes, n: int) -> list[bytes]:
 
 def upload(client: Any, key: str, path: Path, parts: int = 3, order: Sequence[int] | None = None,
            resend: Sequence[int] = (), name: str = "test", commit: bool = True,
-           **init: Any) -> tuple[str, Any]:
+           inputs: dict[str, Path] | None = None, **init: Any) -> tuple[str, Any]:
     """Upload ``path`` in ``parts`` (1-based ``order``, ``resend`` parts sent twice, the first
-    time corrupted so only the re-sent copy is right); returns (episode id, commit response)."""
+    time corrupted so only the re-sent copy is right) and the user ``inputs`` (name -> file);
+    returns (episode id, commit response)."""
     data = Path(path).read_bytes()
     h = {"Authorization": f"Bearer {key}"}
     body = {"name": name, "sha256": hashlib.sha256(data).hexdigest(), "size_bytes": len(data), **init}
@@ -33,6 +34,11 @@ def upload(client: Any, key: str, path: Path, parts: int = 3, order: Sequence[in
             assert r.status_code == 200, r.text
         r = client.put(f"/v1/episodes/{eid}/parts/{n}", content=chunks[n - 1],
                        headers={**h, "X-Part-Sha256": hashlib.sha256(chunks[n - 1]).hexdigest()})
+        assert r.status_code == 200, r.text
+    for input_name, input_path in (inputs or {}).items():
+        body_bytes = Path(input_path).read_bytes()
+        r = client.put(f"/v1/episodes/{eid}/inputs/{input_name}", content=body_bytes,
+                       headers={**h, "X-Sha256": hashlib.sha256(body_bytes).hexdigest()})
         assert r.status_code == 200, r.text
     if not commit:
         return eid, None

@@ -341,3 +341,59 @@ def test_core_registry_plan_publishes_after_the_last_stage(work_dir: Path, recor
         assert json.loads(z.read("manifest.json"))["stages"]["ingest"]["summary"]["frames"] == 30
     finally:
         s.close()
+
+
+def test_uploaded_input_is_checked_at_commit_and_reaches_its_stage(svc: Svc, recording: Path,
+                                                                    tmp_path: Path) -> None:
+    from megovista_core.recording.reader import Recording
+
+    with Recording(recording) as rec:
+        ts = [int(t) for t in rec.frame_timestamps_ns]
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text(json.dumps({"timestamp_ns": ts[0]}) + "\n" + json.dumps({"timestamp_ns": ts[1] + 1}) + "\n")
+    eid, r = upload(svc.client, svc.key, recording, parts=2, inputs={"marks": bad},
+                    params={"qc": {"gates": {"min_frames": 3}}})
+    assert r.status_code == 422, r.text
+    detail = r.json()["detail"]
+    assert detail["topic"] == "marks" and detail["field"] == "line 2.timestamp_ns"
+    assert episode(svc.client, svc.key, eid)["state"] == "uploading"  # open for a corrected input
+    good = tmp_path / "good.jsonl"
+    good.write_text("".join(json.dumps({"timestamp_ns": t}) + "\n" for t in ts[:5]))
+    body = good.read_bytes()
+    r = svc.client.put(f"/v1/episodes/{eid}/inputs/marks", content=body,
+                       headers={**svc.h(), "X-Sha256": hashlib.sha256(b"other").hexdigest()})
+    assert r.status_code == 422 and r.json()["detail"]["field"] == "X-Sha256"
+    r = svc.client.put(f"/v1/episodes/{eid}/inputs/marks", content=body, headers=svc.h())
+    assert r.status_code == 200 and r.json()["sha256"] == hashlib.sha256(body).hexdigest()
+    assert svc.client.put(f"/v1/episodes/{eid}/inputs/nope", content=body, headers=svc.h()).status_code == 422
+    r = svc.client.post(f"/v1/episodes/{eid}/commit", json={}, headers=svc.h())
+    assert r.status_code == 202, r.text
+    e = wait_state(svc.client, svc.key, eid, DONE)
+    assert e["state"] == "published" and e["inputs"]["marks"]["sha256"] == hashlib.sha256(body).hexdigest()
+    brightness = next(s for s in e["stages"] if s["name"] == "brightness")
+    assert brightness["summary"]["marked"] == 5  # the stage read the uploaded file
+    qc = next(g for g in e["qc"]["gates"] if g["name"] == "coverage")
+    assert qc["threshold"] == 3  # the nested override reached the qc stage
+    # the same file and params without the marks is other work: not deduplicated against this one
+    _, r = upload(svc.client, svc.key, recording, parts=1, params={"qc": {"gates": {"min_frames": 3}}})
+    assert r.status_code == 202 and r.json()["deduplicated"] is False
+
+
+def test_nested_params_are_checked_against_the_real_stages(work_dir: Path) -> None:
+    s = Svc(work_dir, graph=None)  # the core's registered graph
+    try:
+        body = {"name": "p", "params": {"qc": {"gates": {"frozen_speed_mm_per_frame": 0.03}},
+                                        "detect": {"preset": "replay"}}}
+        r = s.client.post("/v1/episodes", json=body, headers=s.h())
+        assert r.status_code == 201, r.text
+        assert r.json()["params"]["qc"]["gates"]["frozen_speed_mm_per_frame"] == 0.03
+        for params, field in (({"qc": {"gates": {"frozen_speed": 0.03}}}, "qc.gates.frozen_speed"),
+                              ({"qc": {"gates": {"max_scale_error": "big"}}}, "qc.gates.max_scale_error"),
+                              ({"detect": {"preset": "yolo"}}, "detect.preset"),
+                              ({"nope": {}}, "nope")):
+            r = s.client.post("/v1/episodes", json={"name": "p", "params": params}, headers=s.h())
+            assert r.status_code == 422 and r.json()["detail"]["field"] == field, (params, r.text)
+        assert set(s.ctx.plan.user_inputs(source="upload")) == {"detections"}
+        assert {"mano_dir", "stereo_onnx", "hand_detector_onnx"} <= set(s.ctx.plan.user_inputs(source="plugin"))
+    finally:
+        s.close()

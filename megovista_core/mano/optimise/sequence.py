@@ -168,6 +168,13 @@ def _warm_start(init: HandInit, layer: HandLayer, R: np.ndarray, t: np.ndarray, 
     return warm, wrist_w, dropped
 
 
+def _centred_convolve(x: np.ndarray, kern: np.ndarray) -> np.ndarray:
+    """``x`` convolved with an odd-length kernel, centred, the length of ``x`` whatever the
+    kernel's (``np.convolve(mode="same")`` returns the longer of the two)."""
+    half = len(kern) // 2
+    return np.convolve(x, kern, mode="full")[half:half + len(x)]
+
+
 def _smooth_track(x: np.ndarray, w: np.ndarray, sigma: float) -> np.ndarray:
     """Weighted Gaussian smoothing of one track's start values (n, 51) over its frames.
 
@@ -186,8 +193,8 @@ def _smooth_track(x: np.ndarray, w: np.ndarray, sigma: float) -> np.ndarray:
     half = int(np.ceil(3 * sigma))
     kern = np.exp(-0.5 * (np.arange(-half, half + 1) / sigma) ** 2)
     vals = np.concatenate([q, x[:, 3:]], 1)
-    num = np.stack([np.convolve(vals[:, j] * w, kern, mode="same") for j in range(vals.shape[1])], 1)
-    den = np.convolve(w, kern, mode="same")[:, None]
+    num = np.stack([_centred_convolve(vals[:, j] * w, kern) for j in range(vals.shape[1])], 1)
+    den = _centred_convolve(w, kern)[:, None]
     sm = np.where(den > 1e-9, num / np.maximum(den, 1e-9), vals)
     out = x.copy()
     out[:, 0:3] = so3_log(quat_wxyz_to_matrix(sm[:, :4]))
