@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	if $(BIN)/python -m pip list --format=freeze | grep -qiE '^opencv-(python|python-headless|contrib-python-headless)=='; then \
 	  $(BIN)/python -m pip uninstall --quiet -y opencv-python opencv-python-headless \
 	    opencv-contrib-python-headless opencv-contrib-python; fi
-	$(BIN)/python -m pip install --quiet -e '.[service,detect,test]'
+	$(BIN)/python -m pip install --quiet -e '.[service,detect,test,export]'
 	# Project Aria's reader, without its viewer stack (rerun/jupyter need numpy 2, which
 	# mediapipe's hand models cannot have); its core reader runs on numpy 1.26.
 	$(BIN)/python -m pip install --quiet --no-deps projectaria-tools==2.3.0

@@ -15,7 +15,7 @@ WORKDIR /app
 # Dependencies first (cached while only the code changes); versions are pinned in pyproject.toml.
 COPY pyproject.toml README.md ./
 RUN mkdir -p megovista_core services workers && touch megovista_core/__init__.py services/__init__.py workers/__init__.py \
- && pip install ".[service,detect]" && pip install --no-deps projectaria-tools==2.3.0 \
+ && pip install ".[service,detect,export]" && pip install --no-deps projectaria-tools==2.3.0 \
  && pip uninstall -y megovista
 COPY megovista_core ./megovista_core
 COPY services ./services
