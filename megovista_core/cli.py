@@ -49,7 +49,7 @@ def cmd_validate(a: argparse.Namespace) -> int:
     return 0
 
 
-def _params_arg(text: str) -> dict:
+def params_arg(text: str) -> dict:
     """``--params``: a JSON object, inline or ``@FILE``."""
     try:
         raw = Path(text[1:]).read_text() if text.startswith("@") else text
@@ -61,7 +61,8 @@ def _params_arg(text: str) -> dict:
     return value
 
 
-def _input_arg(text: str) -> tuple[str, str]:
+def input_arg(text: str) -> tuple[str, str]:
+    """``--input``: ``NAME=PATH``."""
     name, sep, path = text.partition("=")
     if not sep or not name or not path:
         raise argparse.ArgumentTypeError(f"--input is NAME=PATH, got {text!r}")
@@ -168,9 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--mano-dir", help="folder with the official MANO_RIGHT.pkl / MANO_LEFT.pkl")
     pr.add_argument("--stereo-onnx", help="a FoundationStereo ONNX export")
     pr.add_argument("--hand-detector-onnx", help="an ego-aware hand detector (ONNX; with the onnx backend)")
-    pr.add_argument("--input", action="append", type=_input_arg, metavar="NAME=PATH",
+    pr.add_argument("--input", action="append", type=input_arg, metavar="NAME=PATH",
                     help="another user input a (plug-in) stage declares")
-    pr.add_argument("--params", type=_params_arg, default=None,
+    pr.add_argument("--params", type=params_arg, default=None,
                     help='stage parameters, nested JSON (or @FILE): \'{"qc": {"gates": {"max_scale_error": 0.03}}}\'; '
                          '{"detect": {"preset": "mediapipe"}} picks a preset')
     pr.add_argument("--stages", nargs="+", help="stages to run (dependencies are added)")

@@ -68,7 +68,7 @@ class Params:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able values (tuples as lists, paths as strings), nested."""
-        return _plain(self)
+        return to_plain(self)
 
     def replace(self: P, overrides: Mapping[str, Any], where: str = "") -> P:
         """A copy with a (possibly nested, partial) mapping of overrides applied."""
@@ -210,13 +210,14 @@ def _build(cls: type[P], data: Mapping[str, Any] | P, where: str) -> P:
         raise InputError(f"bad parameters {where or cls.__name__}: {e}", field=where or None) from None
 
 
-def _plain(obj: Any) -> Any:
+def to_plain(obj: Any) -> Any:
+    """Dataclasses (parameters, summaries), mappings, tuples and paths as plain JSON values."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
     if isinstance(obj, Mapping):
-        return {str(k): _plain(v) for k, v in obj.items()}
+        return {str(k): to_plain(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
+        return [to_plain(v) for v in obj]
     if isinstance(obj, Path):
         return str(obj)
     return obj

@@ -22,10 +22,11 @@ from typing import Any, Mapping
 
 from megovista_core import __version__
 from megovista_core.errors import InputError
-from megovista_core.params import Params, merge_overrides
-from megovista_core.stage import StageSpec, UserInput, jsonable, registered_stages
+from megovista_core.params import Params, merge_overrides, to_plain
+from megovista_core.stage import StageSpec, UserInput, registered_stages
 
 QC_STAGE = "qc"
+QC_FILE = "qc.json"  # the qc stage's verdict (DESIGN 4.4), what the publication rule reads
 RULE_QC_VERDICT = "qc_verdict"
 RULE_AFTER_LAST_STAGE = "after_last_stage"
 PRESET_KEY = "preset"
@@ -133,7 +134,7 @@ class Plan:
                 declares are used).
         """
         mine = {u: input_hashes[u] for u in self.specs[stage].input_names if u in input_hashes}
-        payload = json.dumps({"stage": stage, "version": __version__, "params": jsonable(params),
+        payload = json.dumps({"stage": stage, "version": __version__, "params": to_plain(params),
                               "recording": recording_sha,
                               "deps": {d: dep_keys[d] for d in sorted(self.deps(stage))},
                               "user": dict(sorted(mine.items()))}, sort_keys=True)

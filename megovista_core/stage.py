@@ -31,7 +31,7 @@ from typing import Any, Callable, Literal, Mapping
 
 from megovista_core import __version__
 from megovista_core.errors import InputError
-from megovista_core.params import Params
+from megovista_core.params import Params, to_plain
 from megovista_core.progress import Progress, silent
 
 MANIFEST = "manifest.json"
@@ -184,19 +184,6 @@ def content_sha256(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
-def jsonable(obj: Any) -> Any:
-    """Params, paths, tuples and mappings as plain JSON values."""
-    if isinstance(obj, Params):
-        return obj.to_dict()
-    if isinstance(obj, Mapping):
-        return {str(k): jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [jsonable(v) for v in obj]
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
-
-
 def read_manifest(folder: Path) -> dict | None:
     p = Path(folder) / MANIFEST
     if not p.exists():
@@ -252,10 +239,10 @@ def run_stage(spec: StageSpec, params: Params, inputs: StageInputs, folder: Path
             raise
     wall = time.perf_counter() - t0
     manifest = {"stage": spec.name, "input_hash": key, "version": __version__,
-                "params": jsonable(params), "deps": {k: str(v) for k, v in inputs.deps.items()},
+                "params": to_plain(params), "deps": {k: str(v) for k, v in inputs.deps.items()},
                 "inputs": {k: str(v) for k, v in inputs.user.items()},
                 "input_sha256": inputs.hashes, "wall_time_s": round(wall, 3),
-                "peak_rss_bytes": mem.peak_bytes, "files": result.files, "summary": jsonable(result.summary)}
+                "peak_rss_bytes": mem.peak_bytes, "files": result.files, "summary": to_plain(result.summary)}
     (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     if folder.exists():
         shutil.rmtree(folder)

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 from typing import Any, TextIO
 
+from megovista_core.cli import input_arg, params_arg
 from megovista_core.errors import InputError
 from services.client import (DEFAULT_PART_BYTES, DONE_STATES, KEY_ENV, SERVER_ENV, ServiceClient,
                              UploadEvents, download_export, download_labels, upload_recording,
@@ -35,24 +36,6 @@ def _bytes(text: str) -> int:
     if not m or float(m.group(1)) <= 0:
         raise argparse.ArgumentTypeError(f"expected a size like 16M, 512k or 1048576, got {text!r}")
     return int(float(m.group(1)) * _UNITS[m.group(2).lower()])
-
-
-def _params(text: str) -> dict:
-    try:
-        raw = Path(text[1:]).read_text() if text.startswith("@") else text
-        value = json.loads(raw)
-    except (OSError, ValueError) as e:
-        raise argparse.ArgumentTypeError(f"--params must be a JSON object or @FILE: {e}") from None
-    if not isinstance(value, dict):
-        raise argparse.ArgumentTypeError("--params must be a JSON object {stage: {field: value}}")
-    return value
-
-
-def _input(text: str) -> tuple[str, str]:
-    name, sep, path = text.partition("=")
-    if not sep or not name or not path:
-        raise argparse.ArgumentTypeError(f"--input is NAME=PATH, got {text!r}")
-    return name, path
 
 
 def _mib(n: float) -> str:
@@ -239,9 +222,9 @@ def add_client_commands(sub: argparse._SubParsersAction) -> None:
     u.add_argument("recording")
     common(u)
     u.add_argument("--detections", help="external detections (DESIGN 4.2 JSON Lines)")
-    u.add_argument("--input", action="append", type=_input, metavar="NAME=PATH",
+    u.add_argument("--input", action="append", type=input_arg, metavar="NAME=PATH",
                    help="another user input a stage of the server's plan reads")
-    u.add_argument("--params", type=_params, default=None,
+    u.add_argument("--params", type=params_arg, default=None,
                    help='stage parameters, nested JSON or @FILE: \'{"qc": {"gates": {"max_scale_error": 0.03}}}\'')
     u.add_argument("--name", help="the episode's name (default: the file's stem)")
     u.add_argument("--part-size", type=_bytes, default=DEFAULT_PART_BYTES,

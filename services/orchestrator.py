@@ -34,7 +34,7 @@ from sqlalchemy.orm import Session
 from megovista_core.errors import InputError
 from megovista_core.params import merge_overrides
 from megovista_core.pipeline import publish_labels
-from megovista_core.plan import QC_STAGE, RULE_QC_VERDICT
+from megovista_core.plan import QC_FILE, QC_STAGE, RULE_QC_VERDICT
 from megovista_core.stage import MANIFEST, StageRun as CoreStageRun
 from services import webhooks
 from services.context import ServiceContext
@@ -190,7 +190,7 @@ def _record_qc(ctx: ServiceContext, s: Session, ep: Episode, run: StageRun) -> Q
     if qc is not None:
         return qc
     try:
-        data = json.loads(ctx.store.get_bytes(run.artifact_key + "qc.json"))
+        data = json.loads(ctx.store.get_bytes(run.artifact_key + QC_FILE))
         verdict = data.get("verdict")
         gates = list(data.get("gates", []))
     except Exception as e:  # an unreadable verdict never publishes

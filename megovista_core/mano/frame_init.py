@@ -19,7 +19,6 @@ residual.
 
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -29,7 +28,6 @@ from numpy.typing import NDArray
 
 from megovista_core.camera.rig import RigCalibration
 from megovista_core.detect.detections import FrameDetections
-from megovista_core.errors import InputError
 from megovista_core.mano.anatomy import joint_axes
 from megovista_core.mano.fit import RELAXED_DEG, FitParams, fit_hands
 from megovista_core.mano.layer import NUM_BETAS, HandLayer, builtin_hand_layer

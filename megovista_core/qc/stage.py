@@ -17,6 +17,7 @@ from megovista_core.head.stage import SUMMARY_FILE as HEAD_SUMMARY_FILE, TRAJECT
 from megovista_core.labels.hands_table import read_hands_csv
 from megovista_core.mano.stage import HANDS_WORLD_FILE, QC_INPUTS_FILE
 from megovista_core.params import Params
+from megovista_core.plan import QC_FILE
 from megovista_core.progress import Progress
 from megovista_core.qc.gates import (QcParams, coverage_gates, fitted_scale_gate, frozen_fingers_gate,
                                      solver_spikes_gate)
@@ -24,8 +25,6 @@ from megovista_core.qc.imu_scale import ImuScaleParams, estimate_imu_scale
 from megovista_core.qc.report import QcReport
 from megovista_core.recording.reader import Recording
 from megovista_core.stage import StageInputs, StageResult, StageSpec, register
-
-QC_FILE = "qc.json"
 
 
 @dataclass(frozen=True, kw_only=True)
