@@ -34,6 +34,7 @@ ROUTE_SCOPES: dict[tuple[str, str], str | None] = {
     ("GET", "/v1/episodes/{episode_id}/labels"): "read",
     ("GET", "/v1/episodes/{episode_id}/label-files"): "read",
     ("GET", "/v1/episodes/{episode_id}/labels/{path}"): "read",
+    ("GET", "/v1/episodes/{episode_id}/exports/{fmt}"): "read",
     ("GET", "/v1/episodes/{episode_id}/qc"): "read",
     ("POST", "/v1/episodes/{episode_id}/qc/override"): "review",
     ("GET", "/v1/qc/summary"): "read",
