@@ -231,10 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_demo)
     for ep in entry_points(group=COMMAND_ENTRY_POINTS):
         try:
-            add = ep.load()
+            ep.load()(sub)
         except ImportError:  # an extra that is not installed (e.g. megovista[service])
             continue
-        add(sub)
     return p
 
 

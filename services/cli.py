@@ -13,6 +13,7 @@ folder (``--data``, default ``./megovista-data``).
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import logging
 import os
@@ -143,7 +144,15 @@ def cmd_apikey_create(a: argparse.Namespace) -> int:
 
 
 def add_service_commands(sub: argparse._SubParsersAction) -> None:
-    """Add ``serve``, ``db`` and ``apikey`` to the ``megovista`` parser."""
+    """Add ``serve``, ``db`` and ``apikey`` to the ``megovista`` parser.
+
+    Raises:
+        ImportError: the ``service`` extra is not installed (the command line then leaves
+            these commands out).
+    """
+    for module in ("fastapi", "uvicorn", "sqlalchemy", "alembic"):
+        if importlib.util.find_spec(module) is None:
+            raise ImportError(f"the service commands need megovista[service] ({module} is missing)")
 
     def embedded_flags(p: argparse.ArgumentParser) -> None:
         p.add_argument("--embedded", action="store_true",
