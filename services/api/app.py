@@ -11,7 +11,7 @@ from fastapi.responses import HTMLResponse, JSONResponse
 from megovista_core import __version__
 from megovista_core.errors import InputError, TransientError
 from services.api.dashboard import DASHBOARD_HTML
-from services.api.routes import episodes, exports, health, labels, qc
+from services.api.routes import episodes, exports, health, labels, qc, review
 from services.context import ServiceContext
 from services.limits import QuotaExceeded, RateLimiter, retry_after_header
 from services.orchestrator import Conflict
@@ -65,6 +65,7 @@ def create_app(ctx: ServiceContext) -> FastAPI:
 
     for r in (episodes.router, labels.router, exports.router, qc.router, health.router):
         app.include_router(r)
+    app.include_router(review.router)  # what the dashboard needs beyond the rest
 
     @app.get("/dashboard", response_class=HTMLResponse, include_in_schema=False)
     def dashboard() -> str:
