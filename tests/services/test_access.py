@@ -38,6 +38,11 @@ ROUTE_SCOPES: dict[tuple[str, str], str | None] = {
     ("GET", "/v1/episodes/{episode_id}/qc"): "read",
     ("POST", "/v1/episodes/{episode_id}/qc/override"): "review",
     ("GET", "/v1/qc/summary"): "read",
+    ("GET", "/v1/review/me"): "read",
+    ("GET", "/v1/review/episodes"): "read",
+    ("GET", "/v1/review/fleet"): "read",
+    ("GET", "/v1/episodes/{episode_id}/review/plots"): "read",
+    ("GET", "/v1/episodes/{episode_id}/review/frames/{frame}.jpg"): "read",
     ("GET", "/metrics"): "admin",
     ("GET", "/healthz"): PUBLIC,
     ("GET", "/readyz"): PUBLIC,
@@ -48,7 +53,7 @@ BODIES = {"/v1/episodes": {}, "/v1/episodes/{episode_id}/commit": {},
 
 def _fill(path: str, eid: str) -> str:
     return (path.replace("{episode_id}", eid).replace("{n}", "1").replace("{name}", "marks")
-            .replace("{path}", "qc.json").replace("{fmt}", "lerobot"))
+            .replace("{path}", "qc.json").replace("{fmt}", "lerobot").replace("{frame}", "0"))
 
 
 def _call(client: TestClient, method: str, path: str, eid: str, headers: dict) -> int:
