@@ -14,6 +14,9 @@ from tests.depth.conftest import Plane, render_rig
 
 # Test images are 256 px (f ≈ 75 px/rad): disparities of ~10 px at 0.45 m, so 1 % of depth
 # is 0.1 px of disparity. The dense views keep MID's resolution here (focal scale 1).
+
+pytestmark = pytest.mark.slow  # dense depth on rendered frames
+
 PARAMS = replace(DepthParams(), dense=DenseParams(focal_scale=1.0))
 
 

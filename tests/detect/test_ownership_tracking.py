@@ -15,6 +15,8 @@ from megovista_core.sim.detections import DetectorModel
 from megovista_core.sim.episode import SimConfig
 from tests.detect.synth import SynthEpisode, make_synth
 
+pytestmark = pytest.mark.slow  # ownership over simulated sequences
+
 CFG = SimConfig(seed=1, seconds=4.0, fps=30.0, width=800, height=800, bystanders=2)
 
 

@@ -12,7 +12,7 @@ ROOT = Path(os.environ.get("MEGOVISTA_REALDATA", Path(__file__).resolve().parent
 MM = ROOT / "hands" / "mmpose" / "tests" / "data"
 VRS = ROOT / "aria" / "data" / "gen2" / "aria_gen2_unit_test_sequence_with_bluetooth.vrs"
 
-pytestmark = pytest.mark.realdata
+pytestmark = [pytest.mark.realdata, pytest.mark.slow]  # MediaPipe on real photos and clips
 
 
 @pytest.fixture(scope="module")

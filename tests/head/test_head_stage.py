@@ -12,6 +12,8 @@ from megovista_core.cli import main
 from megovista_core.eval.protocol import evaluate_episode
 from megovista_core.sim.episode import SimConfig, simulate_episode
 
+pytestmark = pytest.mark.slow  # the head stage end to end
+
 CFG = SimConfig(seed=7, day=0, seconds=2.0, fps=30.0, width=320, height=320, imu_rate_hz=200.0,
                 bystanders=0, workers=1)
 

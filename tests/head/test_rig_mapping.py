@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from megovista_core.geometry.so3 import angle_between, chordal_mean
 from megovista_core.head.colmap_db import write_database
@@ -12,6 +13,8 @@ from megovista_core.head.mapping import MappingParams, extract_map, run_mapping
 from megovista_core.head.refine import RefineParams, refine_map
 from megovista_core.head.seed import SeedParams, build_seed, seed_scale, write_seed_reconstruction
 from tests.head.conftest import SyntheticSequence, make_sequence
+
+pytestmark = pytest.mark.slow  # rig SfM on synthetic sequences
 
 
 def _map(seq: SyntheticSequence, tmp: Path, use_seed: bool = True):

@@ -22,6 +22,7 @@ from megovista_core.sim.episode import SimConfig
 
 from .synth import make_asl, make_kitti, radtan_pair
 
+pytestmark = pytest.mark.slow  # import then the head stage
 
 
 def _process_and_eval(recording: Path, reference: Path, out: Path,

@@ -18,6 +18,8 @@ from megovista_core.recording.edit import copy_recording, scale_baselines
 from megovista_core.recording.reader import Recording
 from megovista_core.sim.episode import SimConfig, simulate_episode
 
+pytestmark = pytest.mark.slow  # three full pipelines on a 20 s episode
+
 CFG = SimConfig(seed=21, day=0, seconds=20.0, fps=30.0, width=256, height=256, bystanders=1, workers=1)
 PLAN = local_plan()  # every registered stage, qc last
 

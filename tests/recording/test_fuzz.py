@@ -15,14 +15,15 @@ from __future__ import annotations
 import json
 import math
 import os
-import resource
 import struct
 import tempfile
 import time
+import tracemalloc
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from megovista_core.errors import InputError
@@ -31,9 +32,11 @@ from megovista_core.recording.validate import validate_recording
 
 from .conftest import RawChannel, RawRecording, good_raw, make_calibration
 
+pytestmark = pytest.mark.slow  # hypothesis fuzz, hundreds of cases each
+
 EXAMPLES = int(os.environ.get("MEGOVISTA_FUZZ_EXAMPLES", "300"))
 CASE_SECONDS = 10.0  # one validation of a file of a few tens of kB: far less
-CASE_RSS_BYTES = 512 * 1024 ** 2  # growth of the peak RSS over the whole run
+CASE_PEAK_BYTES = 512 * 1024 ** 2  # the most one validation may allocate (Python and numpy)
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=False, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 OUTCOMES: dict[str, int] = {}
@@ -46,18 +49,13 @@ def _valid() -> bytes:
     return path.read_bytes()
 
 
-def _peak_rss() -> int:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-
-
-_RSS0 = _peak_rss()
-
-
 def _check(data: bytes, decode: str = "all") -> str:
     """Validate ``data``; the outcome (``valid`` or the rule), or an AssertionError."""
     with tempfile.NamedTemporaryFile(suffix=".mcap", delete=False) as f:
         f.write(data)
     t0 = time.monotonic()
+    # Traced allocations of this case only (the process's peak RSS belongs to the whole session).
+    tracemalloc.start()
     try:
         validate_recording(f.name, decode=decode)
         out = "valid"
@@ -67,9 +65,11 @@ def _check(data: bytes, decode: str = "all") -> str:
         assert e.message and len(str(e)) < 4000, f"no or an unbounded message: {str(e)[:300]}"
         out = e.rule
     finally:
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
         os.unlink(f.name)
     assert time.monotonic() - t0 < CASE_SECONDS, "validation took too long (a hang?)"
-    assert _peak_rss() - _RSS0 < CASE_RSS_BYTES, "validation allocated far more than the file"
+    assert peak < CASE_PEAK_BYTES, f"validation allocated {peak} bytes, far more than the file"
     OUTCOMES[out] = OUTCOMES.get(out, 0) + 1
     return out
 

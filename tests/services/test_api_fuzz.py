@@ -24,6 +24,8 @@ from services.embedded import start_embedded
 from tests.services.conftest import embedded_settings
 from tests.services.helpers import upload, wait_state
 
+pytestmark = pytest.mark.slow  # hypothesis over every API operation
+
 EXAMPLES = int(os.environ.get("MEGOVISTA_API_FUZZ_EXAMPLES", "300"))
 STATE: dict[str, Any] = {}
 CODES: dict[int, int] = {}

@@ -11,7 +11,7 @@ from services.storage import LocalStore, ObjectNotFound, ObjectStore, open_store
 from services.storage import keys
 
 
-@pytest.fixture(params=["local", "s3"])
+@pytest.fixture(params=["local", pytest.param("s3", marks=[pytest.mark.servers, pytest.mark.slow])])
 def store(request, tmp_path: Path) -> ObjectStore:
     if request.param == "local":
         return open_store((tmp_path / "store").as_uri())

@@ -21,6 +21,8 @@ from megovista_core.mano.optimise.gn_preconditioner import (
 from megovista_core.mano.optimise.objective import NUM_VARS
 from megovista_core.mano.optimise.sequence import build_problem
 
+pytestmark = pytest.mark.slow  # solver convergence runs
+
 V = NUM_VARS
 
 

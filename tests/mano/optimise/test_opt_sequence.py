@@ -25,6 +25,8 @@ from megovista_core.mano.optimise.sequence import FILLED_CONFIDENCE
 from megovista_core.mano.optimise.torch_geometry import bend_angles
 from tests.mano.optimise.conftest import NOISE_FREE, SMALL
 
+pytestmark = pytest.mark.slow  # whole-sequence optimisations
+
 SIDES = ("left", "right")
 
 

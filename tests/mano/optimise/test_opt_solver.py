@@ -15,6 +15,8 @@ from megovista_core.mano.optimise.objective import NUM_VARS
 from megovista_core.mano.optimise.preconditioner import BandedPreconditioner
 from megovista_core.mano.optimise.sequence import build_problem
 
+pytestmark = pytest.mark.slow  # solver convergence runs
+
 
 @pytest.fixture(scope="module")
 def tiny(small_problem, layers):
