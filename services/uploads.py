@@ -24,7 +24,7 @@ import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
@@ -113,6 +113,31 @@ def _require_uploading(ep: Episode) -> None:
                        field="state")
 
 
+def _store(ctx: ServiceContext, key: str, chunks: Iterable[bytes], limit: int,
+           too_large: Callable[[], InputError], want: str | None, what: str, field: str,
+           sha_field: str, sha_rule: str) -> tuple[int, str]:
+    """Spool ``chunks`` (at most ``limit`` bytes, not empty), check their sha256 against ``want``
+    and store them at ``key``; their size and sha256."""
+    h = hashlib.sha256()
+    size = 0
+    with tempfile.SpooledTemporaryFile(max_size=16 << 20, dir=_tmp(ctx)) as f:
+        for chunk in chunks:
+            size += len(chunk)
+            if size > limit:
+                raise too_large()
+            h.update(chunk)
+            f.write(chunk)
+        if size == 0:
+            raise InputError(f"empty {what}", field=field)
+        digest = h.hexdigest()
+        if want and want != digest:
+            raise InputError(f"{what} arrived with sha256 {digest}, the client sent {want}",
+                             field=sha_field, rule=sha_rule)
+        f.seek(0)
+        ctx.store.put_stream(key, f)  # type: ignore[arg-type]
+    return size, digest
+
+
 def put_part(ctx: ServiceContext, ep: Episode, number: int, chunks: Iterable[bytes],
              sha256: str | None = None) -> UploadPart:
     """Store part ``number`` (1-based) from ``chunks``; a re-sent part replaces the old one.
@@ -125,28 +150,17 @@ def put_part(ctx: ServiceContext, ep: Episode, number: int, chunks: Iterable[byt
         raise InputError(f"part number must be in 1..{MAX_PARTS}", field="n")
     want = _check_sha(sha256, "X-Part-Sha256")
     budget, rule = limits.part_budget(ctx, ep, number)
-    h = hashlib.sha256()
-    size = 0
-    with tempfile.SpooledTemporaryFile(max_size=16 << 20, dir=_tmp(ctx)) as f:
-        for chunk in chunks:
-            size += len(chunk)
-            if size > budget:
-                if rule == "project_max_upload_bytes":
-                    raise limits.QuotaExceeded(f"part {number} exceeds the project's quota of bytes in "
-                                               "open uploads", field="n", rule=rule)
-                raise InputError(f"part {number} is larger than the {budget} bytes left under {rule}",
-                                 field="n", rule=rule)
-            h.update(chunk)
-            f.write(chunk)
-        if size == 0:
-            raise InputError("empty part", field="n")
-        digest = h.hexdigest()
-        if want and want != digest:
-            raise InputError(f"part {number} arrived with sha256 {digest}, the client sent {want}",
-                             field="X-Part-Sha256", rule="part hash must match")
-        f.seek(0)
-        key = keys.part_key(ep.id, number)
-        ctx.store.put_stream(key, f)  # type: ignore[arg-type]
+
+    def too_large() -> InputError:
+        if rule == "project_max_upload_bytes":
+            return limits.QuotaExceeded(f"part {number} exceeds the project's quota of bytes in "
+                                        "open uploads", field="n", rule=rule)
+        return InputError(f"part {number} is larger than the {budget} bytes left under {rule}",
+                          field="n", rule=rule)
+
+    key = keys.part_key(ep.id, number)
+    size, digest = _store(ctx, key, chunks, budget, too_large, want, f"part {number}", "n",
+                          "X-Part-Sha256", "part hash must match")
     with ctx.db.session() as s:
         part = s.merge(UploadPart(episode_id=ep.id, number=number, size_bytes=size, sha256=digest,
                                   key=key, received_at=utcnow()))
@@ -169,25 +183,12 @@ def put_input(ctx: ServiceContext, ep: Episode, name: str, chunks: Iterable[byte
         raise InputError(f"no stage of the plan reads an uploaded input {name!r}; inputs: "
                          f"{', '.join(known) or 'none'}", field="name")
     want = _check_sha(sha256, "X-Sha256")
-    h = hashlib.sha256()
-    size = 0
-    with tempfile.SpooledTemporaryFile(max_size=16 << 20, dir=_tmp(ctx)) as f:
-        for chunk in chunks:
-            size += len(chunk)
-            if size > ctx.settings.max_part_bytes:
-                raise InputError(f"input larger than {ctx.settings.max_part_bytes} bytes", field=name,
-                                 rule="max_part_bytes")
-            h.update(chunk)
-            f.write(chunk)
-        if size == 0:
-            raise InputError(f"empty input {name}", field=name)
-        digest = h.hexdigest()
-        if want and want != digest:
-            raise InputError(f"input {name} arrived with sha256 {digest}, the client sent {want}",
-                             field="X-Sha256", rule="hash must match")
-        f.seek(0)
-        key = keys.input_key(ep.id, name)
-        ctx.store.put_stream(key, f)  # type: ignore[arg-type]
+    limit = ctx.settings.max_part_bytes
+    key = keys.input_key(ep.id, name)
+    size, digest = _store(ctx, key, chunks, limit,
+                          lambda: InputError(f"input larger than {limit} bytes", field=name,
+                                             rule="max_part_bytes"),
+                          want, f"input {name}", name, "X-Sha256", "hash must match")
     entry = {"key": key, "sha256": digest, "size_bytes": size}
     with ctx.db.session() as s:
         e = s.get(Episode, ep.id)
