@@ -167,7 +167,11 @@ def registered_stages() -> dict[str, StageSpec]:
                 raise
     for ep in entry_points(group=STAGE_ENTRY_POINTS):
         ep.load()
-    return dict(_REGISTRY)
+    # Built-in stages in their modules' order, then plug-ins by name: the same in every process,
+    # whichever stage module happened to be imported first (stage modules import each other).
+    rank = {m: i for i, m in enumerate(BUILTIN_STAGE_MODULES)}
+    key = lambda s: (rank.get(s.run.__module__, len(rank)), s.name)  # noqa: E731
+    return {s.name: s for s in sorted(_REGISTRY.values(), key=key)}
 
 
 def content_sha256(path: Path, chunk: int = 1 << 20) -> str:

@@ -74,7 +74,7 @@ class Outbox:
 
 def drives(ctx: ServiceContext, ep: Episode) -> bool:
     """True when ``ctx`` runs ``ep``'s plan (an episode is driven only under its own plan)."""
-    return list(ep.plan or []) == list(ctx.plan.stages)
+    return set(ep.plan or []) == set(ctx.plan.stages)  # the same stages (their order is the graph's)
 
 
 def record_event(s: Session, ep: Episode, kind: str, stage: str | None = None,

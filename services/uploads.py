@@ -216,7 +216,7 @@ def _same_work(a: Episode, b: Episode) -> bool:
     """Would ``a`` and ``b`` (same file) compute the same labels under the same gate: equal
     parameters, user inputs and plan?"""
     return ((a.params or {}) == (b.params or {}) and _input_digests(a) == _input_digests(b)
-            and list(a.plan or []) == list(b.plan or []))
+            and set(a.plan or []) == set(b.plan or []))
 
 
 def list_parts(ctx: ServiceContext, episode_id: str) -> list[UploadPart]:
