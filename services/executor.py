@@ -201,7 +201,7 @@ def fetch_cached(ctx: ServiceContext, key: str, sha256: str, suffix: str) -> Pat
         os.utime(path)
         return path
     ctx.store.get_file(key, path)
-    _prune_cache(cache, ctx.settings.cache_max_bytes, keep=path)
+    prune_cache(cache, ctx.settings.cache_max_bytes, keep=path)
     return path
 
 
@@ -226,14 +226,18 @@ def _input_paths(ctx: ServiceContext, spec: StageSpec, uploaded: dict) -> dict[s
     return out
 
 
-def _prune_cache(cache: Path, max_bytes: int, keep: Path) -> None:
-    files = sorted((p for p in cache.iterdir() if p.is_file() and p != keep), key=lambda p: p.stat().st_atime)
-    total = sum(p.stat().st_size for p in files) + keep.stat().st_size
-    for p in files:
-        if total <= max_bytes:
-            break
-        total -= p.stat().st_size
-        p.unlink(missing_ok=True)
+def prune_cache(folder: Path, max_bytes: int, keep: Path) -> None:
+    """Remove the least recently used files until ``folder`` holds at most ``max_bytes``."""
+    try:
+        files = sorted((p for p in folder.iterdir() if p.is_file() and p != keep), key=lambda p: p.stat().st_atime)
+        total = sum(p.stat().st_size for p in files) + keep.stat().st_size
+        for p in files:
+            if total <= max_bytes:
+                break
+            total -= p.stat().st_size
+            p.unlink(missing_ok=True)
+    except OSError:  # a concurrent process pruned first
+        pass
 
 
 def _backoff(ctx: ServiceContext, attempt: int) -> float:

@@ -32,6 +32,7 @@ from megovista_core.labels.trajectory import read_tum
 from megovista_core.mano.skeleton import OPENPOSE_PARENTS
 from megovista_core.recording.reader import Recording
 from services.context import ServiceContext
+from services.executor import prune_cache
 from services.models import (ACTIVE_STATES, PENDING, PUBLISHED, QUEUED, RUNNING, SUCCEEDED, Episode, QcResult,
                              StageRun, utcnow)
 from services.redact import public_error
@@ -201,7 +202,7 @@ class _Local:
             return
         folder.mkdir(parents=True, exist_ok=True)
         ctx.store.get_file(key, self.path)  # atomic: a partial file never appears
-        _prune(folder, max(64 << 20, ctx.settings.cache_max_bytes // 10), keep=self.path)
+        prune_cache(folder, max(64 << 20, ctx.settings.cache_max_bytes // 10), keep=self.path)
 
     def __enter__(self) -> Path:
         return self.path
@@ -209,20 +210,6 @@ class _Local:
     def __exit__(self, *exc: object) -> None:
         if not self.keep:
             self.path.unlink(missing_ok=True)
-
-
-def _prune(folder: Path, max_bytes: int, keep: Path) -> None:
-    """Remove the least recently used files until ``folder`` holds at most ``max_bytes``."""
-    try:
-        files = sorted((p for p in folder.iterdir() if p.is_file() and p != keep), key=lambda p: p.stat().st_atime)
-        total = sum(p.stat().st_size for p in files) + keep.stat().st_size
-        for p in files:
-            if total <= max_bytes:
-                break
-            total -= p.stat().st_size
-            p.unlink(missing_ok=True)
-    except OSError:  # a concurrent request pruned first
-        pass
 
 
 def recording_path(ctx: ServiceContext, ep: Episode) -> Path | None:
