@@ -215,7 +215,8 @@ def publish(ctx: ServiceContext, episode_id: str, allowed_from: tuple[str, ...])
     """Assemble the label folder from the stages' artifacts, store it, mark ``published``.
 
     The label files are written before the state changes, so ``published`` always has its
-    labels; two concurrent publishers write the same files and only one changes the state.
+    labels; two concurrent publishers overwrite the same files in place (never a moment without
+    them, so a download racing the second one reads a whole folder) and only one changes the state.
     """
     with ctx.db.session() as s:
         runs = {n: (r.input_hash, r.artifact_key) for n, r in runs_of(s, episode_id).items()}
@@ -230,8 +231,7 @@ def publish(ctx: ServiceContext, episode_id: str, allowed_from: tuple[str, ...])
             core_runs[name] = CoreStageRun(name, input_hash, folder, True, manifest)
         out = Path(tmp) / "labels"
         publish_labels(ctx.plan, core_runs, out)
-        ctx.store.delete_prefix(prefix)
-        ctx.store.upload_folder(out, prefix)
+        ctx.store.replace_folder(out, prefix)
     outbox = Outbox()
     with ctx.db.session() as s:
         ep = s.get(Episode, episode_id)

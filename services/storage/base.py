@@ -93,6 +93,18 @@ class ObjectStore(abc.ABC):
             keys.append(prefix + r)
         return keys
 
+    def replace_folder(self, folder: Path, prefix: str) -> list[str]:
+        """Make ``prefix`` hold exactly the files of ``folder``: overwrite, then drop the stale keys.
+
+        A key that is in both the old and the new folder is never absent, so a reader listing
+        the prefix while another writer replaces it with the same files never meets a gap.
+        """
+        old = set(self.list(prefix))
+        written = self.upload_folder(folder, prefix)
+        for k in sorted(old - set(written)):
+            self.delete(k)
+        return written
+
     def download_folder(self, prefix: str, folder: Path) -> list[Path]:
         """Write every object under ``prefix`` into ``folder`` (relative paths kept)."""
         folder = Path(folder)

@@ -67,6 +67,33 @@ def test_folder_round_trip_writes_the_manifest_last(store: ObjectStore, tmp_path
     assert (out / "depth/keyframes/7.npz").read_bytes() == b"\x00" * 10
 
 
+def test_replace_folder_never_leaves_a_kept_file_absent(store: ObjectStore, tmp_path: Path) -> None:
+    """A second publisher replacing the label folder with the same files: a reader that lists
+    the prefix mid-way still opens every key it listed (the fleet's resent-part race)."""
+    prefix = keys.labels_prefix("e1")
+    old, new = tmp_path / "old", tmp_path / "new"
+    for folder, names in ((old, ("a.csv", "stale.csv")), (new, ("a.csv", "b.csv"))):
+        folder.mkdir()
+        for n in names:
+            (folder / n).write_text(f"{folder.name}:{n}")
+    store.upload_folder(old, prefix)
+    seen = []
+    put = store.put_file
+
+    def put_and_read(key: str, path: Path) -> None:  # a reader between every write
+        put(key, path)
+        seen.extend(store.get_bytes(k) for k in store.list(prefix))
+
+    store.put_file = put_and_read
+    try:
+        assert store.replace_folder(new, prefix) == [prefix + "a.csv", prefix + "b.csv"]
+    finally:
+        del store.put_file
+    assert len(seen) == 5  # 2 listed after the first write, 3 after the second: none missing
+    assert store.list(prefix) == [prefix + "a.csv", prefix + "b.csv"]
+    assert store.get_bytes(prefix + "a.csv") == b"new:a.csv"
+
+
 def test_keys_are_deterministic_and_checked() -> None:
     assert keys.artifact_prefix("e", "head", "h") == "episodes/e/head/h/"
     assert keys.manifest_key(keys.artifact_prefix("e", "head", "h")) == "episodes/e/head/h/manifest.json"
