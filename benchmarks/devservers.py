@@ -187,3 +187,138 @@ def drop_postgres_database(admin_url: str, name: str) -> None:
 
     with psycopg.connect(admin_url, autocommit=True) as c:
         c.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+@dataclass
+class RedisServer:
+    """A private ``redis-server`` on ``port`` with its folder; :meth:`stop` and :meth:`start`
+    restart it where it was (``persist=False``: no RDB/AOF, so a restart loses every key, as a
+    broker without persistence or a replaced broker machine does)."""
+
+    port: int
+    data_dir: Path
+    persist: bool = False
+    process: subprocess.Popen | None = None
+
+    @property
+    def url(self) -> str:
+        return f"redis://127.0.0.1:{self.port}/0"
+
+    def start(self, timeout_s: float = 20.0) -> "RedisServer":
+        exe = shutil.which("redis-server")
+        if not exe:
+            raise FileNotFoundError("redis-server is not installed")
+        persist = ["--appendonly", "yes", "--appendfsync", "always"] if self.persist else \
+            ["--save", "", "--appendonly", "no"]
+        log = open(self.data_dir / "redis.log", "ab")
+        self.process = subprocess.Popen(
+            [exe, "--port", str(self.port), "--bind", "127.0.0.1", "--dir", str(self.data_dir),
+             "--daemonize", "no", "--protected-mode", "no", *persist],
+            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+        log.close()
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"redis-server exited ({self.process.returncode}); see {self.data_dir}/redis.log")
+            if answers("127.0.0.1", self.port, 0.3):
+                return self
+            time.sleep(0.05)
+        self.stop()
+        raise RuntimeError(f"redis-server did not answer on {self.port} within {timeout_s:.0f} s")
+
+    def stop(self, sig: int = signal.SIGKILL) -> None:
+        """End the server (SIGKILL by default: a crash, nothing saved on the way out)."""
+        p, self.process = self.process, None
+        if p is not None and p.poll() is None:
+            try:
+                os.killpg(p.pid, sig)
+            except ProcessLookupError:
+                pass
+            p.wait(20)
+
+    def close(self) -> None:
+        self.stop()
+        shutil.rmtree(self.data_dir, ignore_errors=True)
+
+
+def start_redis(port: int | None = None, persist: bool = False) -> RedisServer:
+    """Start a private ``redis-server`` on a free port (or ``port``) in a temporary folder."""
+    import tempfile
+
+    server = RedisServer(port or free_port(), Path(tempfile.mkdtemp(prefix="megovista-redis-")), persist)
+    return server.start()
+
+
+PG_BIN = Path(os.environ.get("MEGOVISTA_PG_BIN", "/usr/lib/postgresql/15/bin"))
+
+
+@dataclass
+class PostgresServer:
+    """A private PostgreSQL cluster (trust auth, user ``postgres``) on ``port`` in ``data_dir``;
+    :meth:`stop` and :meth:`start` restart it where it was. Run as the ``postgres`` user when
+    this process is root (``initdb`` refuses root)."""
+
+    port: int
+    data_dir: Path
+
+    @property
+    def admin_url(self) -> str:
+        return f"postgresql://postgres@127.0.0.1:{self.port}/postgres"
+
+    def _cmd(self, *args: str) -> list[str]:
+        cmd = [str(PG_BIN / args[0]), *args[1:]]
+        return ["runuser", "-u", "postgres", "--", *cmd] if os.geteuid() == 0 else cmd
+
+    def _run(self, *args: str, timeout_s: float = 60.0) -> None:
+        p = subprocess.run(self._cmd(*args), capture_output=True, text=True, timeout=timeout_s,
+                           stdin=subprocess.DEVNULL)
+        if p.returncode != 0:
+            raise RuntimeError(f"{args[0]} failed ({p.returncode}): {p.stdout[-2000:]}{p.stderr[-2000:]}")
+
+    def pgdata(self) -> Path:
+        return self.data_dir / "pgdata"
+
+    def init(self) -> "PostgresServer":
+        self._run("initdb", "-D", str(self.pgdata()), "-A", "trust", "-U", "postgres", "--no-sync",
+                  "-E", "UTF8", "--locale", "C")
+        return self
+
+    def start(self, timeout_s: float = 30.0) -> "PostgresServer":
+        opts = (f"-p {self.port} -c listen_addresses=127.0.0.1 -c unix_socket_directories={self.data_dir} "
+                "-c fsync=off -c synchronous_commit=off -c full_page_writes=off -c max_connections=200")
+        self._run("pg_ctl", "-D", str(self.pgdata()), "-l", str(self.data_dir / "postgres.log"), "-o", opts,
+                  "-w", "-t", str(int(timeout_s)), "start", timeout_s=timeout_s + 10)
+        return self
+
+    def stop(self, mode: str = "immediate") -> None:
+        """Stop the server (``immediate``: every connection cut at once, as a crash does;
+        ``fast``: a clean shutdown)."""
+        if (self.pgdata() / "postmaster.pid").exists():
+            self._run("pg_ctl", "-D", str(self.pgdata()), "-m", mode, "-w", "stop")
+
+    def close(self) -> None:
+        try:
+            self.stop()
+        finally:
+            shutil.rmtree(self.data_dir, ignore_errors=True)
+
+
+def start_postgres(port: int | None = None) -> PostgresServer:
+    """Create and start a private PostgreSQL cluster on a free port in a temporary folder
+    (owned by ``postgres`` when this process is root)."""
+    import tempfile
+
+    if not (PG_BIN / "initdb").exists():
+        raise FileNotFoundError(f"no PostgreSQL binaries in {PG_BIN} (set MEGOVISTA_PG_BIN)")
+    d = Path(tempfile.mkdtemp(prefix="megovista-pg-"))
+    if os.geteuid() == 0:
+        import pwd
+
+        pw = pwd.getpwnam("postgres")
+        os.chown(d, pw.pw_uid, pw.pw_gid)
+    server = PostgresServer(port or free_port(), d)
+    try:
+        return server.init().start()
+    except Exception:
+        shutil.rmtree(d, ignore_errors=True)
+        raise

@@ -23,6 +23,7 @@ from services.settings import ServiceSettings
 
 RECONCILE_TASK = "megovista.reconcile"
 WEBHOOK_TASK = "megovista.webhook"
+BROKER_MARKER = "megovista-broker-marker"
 
 
 def stage_task_name(stage: str) -> str:
@@ -65,6 +66,8 @@ class CeleryDispatcher:
     def __init__(self, app: Celery, settings: ServiceSettings, plan: Plan) -> None:
         self.app, self.settings, self.plan = app, settings, plan
         self._redis = None
+        self._unreachable_since: float | None = None
+        self._marker: bytes | None = None
 
     @classmethod
     def for_settings(cls, settings: ServiceSettings, plan: Plan) -> "CeleryDispatcher":
@@ -94,3 +97,41 @@ class CeleryDispatcher:
 
     def ping(self) -> None:
         self._client().ping()
+
+    def broker_lost(self) -> tuple[str, bool] | None:
+        """Why messages sent before now may be gone, and whether that is certain (then the
+        reconciler records it on each episode); None when nothing was lost. Raises when the
+        broker does not answer now. Asked once per reconciler pass.
+
+        A marker key (under the deployment's key prefix) lives beside the queues. Missing
+        where this process saw it before: the broker lost its keys — restarted without
+        persistence, flushed or replaced — and every queued or unacknowledged message with them.
+        Missing at this process's first look: a new deployment, or a loss while no reconciler
+        ran (not certain). A broker this process could not reach on an earlier call may have
+        refused sends meanwhile (certain).
+        """
+        import time
+        import uuid
+
+        key = self.settings.redis_key_prefix + BROKER_MARKER
+        try:
+            r = self._client()
+            seen, self._marker = self._marker, r.get(key)
+            if self._marker is None:
+                value = uuid.uuid4().hex.encode()
+                self._marker = value if r.set(key, value, nx=True) else r.get(key)
+                created = self._marker == value
+            else:
+                created = False
+        except Exception:
+            if self._unreachable_since is None:
+                self._unreachable_since = time.monotonic()
+            raise
+        since, self._unreachable_since = self._unreachable_since, None
+        if created:
+            if seen is None:
+                return "the broker holds no marker yet (a new deployment, or emptied while no reconciler ran)", False
+            return "the broker lost its messages (its marker key was gone: restarted empty, flushed or replaced)", True
+        if since is not None:
+            return f"the broker was unreachable for about {time.monotonic() - since:.0f} s", True
+        return None

@@ -35,6 +35,9 @@ class Dispatcher(Protocol):
     def ping(self) -> None:
         """Raise when the broker does not answer."""
 
+    # optional: ``broker_lost() -> str | None`` — why messages sent earlier may be gone (the
+    # reconciler then re-sends every queued run at once); a dispatcher without it never loses any
+
 
 class LocalQueue:
     """Embedded mode's broker: two in-memory queues (stage runs, webhook deliveries) with

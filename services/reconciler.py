@@ -5,7 +5,11 @@ Each pass, from the database alone:
 1. **stale**: a ``running`` run whose lease expired (its worker died or hung) is put back to
    ``queued`` and re-sent — the old worker, if it wakes up, has lost the lease and records nothing;
 2. **lost**: a ``queued`` run whose message has not been picked up after ``resend_after_s``
-   (doubling per re-send) is re-sent; a duplicate finds the run leased or done and does nothing;
+   (doubling per re-send) is re-sent; a duplicate finds the run leased or done and does nothing.
+   When the broker may have lost messages (``dispatcher.broker_lost()``: restarted empty, or
+   unreachable since this process's last pass) every queued run is re-sent at once, and —
+   when the loss is certain — a ``broker:resent`` event on each of its episodes records the
+   reason and the stages re-sent;
 3. **stuck**: an active episode with a ready ``pending`` stage, or with every stage done but
    not finished, is advanced (a task that died between its record and its dispatch);
 4. **webhooks**: a pending delivery past its next attempt time is re-sent;
@@ -74,6 +78,9 @@ def reconcile(ctx: ServiceContext, now: dt.datetime | None = None, startup: bool
             plans[episode_id] = ep if ep is not None and orchestrator.drives(ctx, ep) else None
         return plans[episode_id]
 
+    loss = _broker_lost(ctx)
+    broker_lost = loss[0] if loss else None
+    resent: dict[str, list[str]] = {}
     with ctx.db.session() as s:
         stale_q = select(StageRun).where(StageRun.status == RUNNING)
         if not startup:
@@ -112,7 +119,8 @@ def reconcile(ctx: ServiceContext, now: dt.datetime | None = None, startup: bool
             if mine(run.episode_id) is None:
                 continue
             wait = ctx.settings.resend_after_s * 2.0 ** min(max(0, run.dispatch_count - 1), 4)
-            due = startup or run.dispatched_at is None or run.dispatched_at + dt.timedelta(seconds=wait) < now
+            due = (startup or broker_lost is not None or run.dispatched_at is None
+                   or run.dispatched_at + dt.timedelta(seconds=wait) < now)
             if not due:
                 continue
             mid = new_id()
@@ -124,6 +132,14 @@ def reconcile(ctx: ServiceContext, now: dt.datetime | None = None, startup: bool
             if r.rowcount == 1:
                 out.stages.append((run.episode_id, run.stage, mid))
                 rep.lost.append(f"{run.episode_id}/{run.stage}")
+                if broker_lost is not None:
+                    resent.setdefault(run.episode_id, []).append(run.stage)
+        for episode_id, stages in resent.items():
+            if loss and loss[1]:
+                orchestrator.record_event(s, mine(episode_id), "broker:resent",
+                                          detail={"reason": broker_lost, "resent": sorted(stages)})
+        if broker_lost is not None:
+            log.warning("reconciler: %s; re-sent %d queued runs", broker_lost, sum(map(len, resent.values())))
         active = list(s.scalars(select(Episode.id).where(Episode.state.in_(ACTIVE_STATES))
                                 .order_by(Episode.updated_at).limit(limit)))
         hooks = list(s.scalars(select(WebhookDelivery.id)
@@ -140,6 +156,20 @@ def reconcile(ctx: ServiceContext, now: dt.datetime | None = None, startup: bool
     if rep.stale or rep.lost or rep.advanced or rep.expired:
         log.info("reconciler: %s", rep.to_dict())
     return rep
+
+
+def _broker_lost(ctx: ServiceContext) -> tuple[str, bool] | None:
+    """The dispatcher's reason to believe messages were lost, if it can tell (see the module
+    docstring); None when it cannot or the broker does not answer now (the sends of this pass
+    fail then, and a later pass looks again)."""
+    check = getattr(ctx.dispatcher, "broker_lost", None)
+    if check is None:
+        return None
+    try:
+        return check()
+    except Exception as e:
+        log.warning("reconciler: the broker does not answer (%s: %s)", type(e).__name__, e)
+        return None
 
 
 def expire_uploads(ctx: ServiceContext, now: dt.datetime, limit: int = 500) -> list[str]:
