@@ -31,11 +31,13 @@ def _size(text: str) -> tuple[int, int]:
 
 def cmd_simulate(a: argparse.Namespace) -> int:
     from megovista_core.sim.episode import SimConfig, simulate_episode
+    from megovista_core.sim.planted import PlantedFailure
 
     cfg = SimConfig(seed=a.seed, day=a.day, seconds=a.seconds, fps=a.fps, width=a.size[0],
                     height=a.size[1], bystanders=a.bystanders,
                     calibration_capture=a.calibration_capture, mocap_noise=a.mocap_noise, touch=a.touch,
-                    with_imu=not a.no_imu, workers=a.workers)
+                    with_imu=not a.no_imu, workers=a.workers,
+                    plants=tuple(PlantedFailure.parse(p) for p in a.plant or ()))
     report = simulate_episode(cfg, Path(a.out), progress=progress_printer("simulate"))
     print(json.dumps(report, indent=2))
     return 0
@@ -156,6 +158,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--touch", action="store_true", help="a bystander's hand touches the wearer's (1.5 s)")
     s.add_argument("--no-imu", action="store_true", help="a rig without an IMU (no /imu topic)")
     s.add_argument("--workers", type=int, default=0, help="rendering processes (0: all cores)")
+    s.add_argument("--plant", action="append", metavar="KIND:HAND:START_S:DURATION_S[:DU,DV]",
+                   help="plant a detector failure of a wearer hand in detections.jsonl (repeatable): "
+                        "bystander, swap, frozen, offset (DU,DV pixels) or missed; recorded in "
+                        "reference/planted_failures.json")
     s.set_defaults(func=cmd_simulate)
 
     v = sub.add_parser("validate", help="check a recording against the contract")

@@ -6,6 +6,8 @@ Writes (DESIGN 4.1, 4.3, 4.6):
     OUT/detections.jsonl        the stand-in detector's output per MID frame
     OUT/truth/                  world_from_rig.tum, hands_world.csv, bystanders_world.csv,
                                 cluster_from_rig.json, hands_mano.npz
+    OUT/reference/planted_failures.json   only with ``SimConfig.plants``: the detector failures
+                                planted in detections.jsonl (:mod:`megovista_core.sim.planted`)
 Everything is a deterministic function of the :class:`SimConfig`.
 """
 
@@ -32,6 +34,7 @@ from megovista_core.sim.bodies import hand_group_id, people_groups
 from megovista_core.sim.detections import DetectorModel, detect_hand, joint_visibility, write_detection_line
 from megovista_core.sim.imu import synthesize_imu
 from megovista_core.sim.motion import make_head_motion
+from megovista_core.sim.planted import DetectionPlanter, PlantedFailure
 from megovista_core.sim.people import HandState, Person, make_bystander, make_wearer, touch_hand
 from megovista_core.sim.render import Renderer, RenderOutput
 from megovista_core.sim.rig_model import SimDevice, make_device
@@ -63,6 +66,8 @@ class SimConfig:
         touch: bystander 0's right hand touches the wearer's left hand for 1.5 s from 35 %
             of the episode (needs a bystander).
         workers: rendering processes (0: all cores).
+        plants: detector failures planted in ``detections.jsonl`` (and recorded in
+            ``reference/planted_failures.json``); see :mod:`megovista_core.sim.planted`.
     """
 
     seed: int = 0
@@ -81,6 +86,7 @@ class SimConfig:
     mocap_noise: bool = False
     touch: bool = False
     workers: int = 0
+    plants: tuple[PlantedFailure, ...] = ()
 
     def validate(self) -> None:
         if self.seconds <= 0 or self.fps <= 0 or self.imu_rate_hz <= 0:
@@ -93,6 +99,8 @@ class SimConfig:
             raise InputError("bystanders must be >= 0", field="bystanders")
         if self.image_format not in ("jpeg", "png"):
             raise InputError("image format must be jpeg or png", field="image_format")
+        for p in self.plants:
+            p.validate(self.seconds, self.bystanders)
 
 
 class Episode:
@@ -279,6 +287,7 @@ def simulate_episode(cfg: SimConfig, out: Path, progress: Progress | None = None
     meta = {"device": "megovista-sim", "simulator_seed": str(cfg.seed), "capture_day": str(cfg.day),
             "calibration_capture": str(cfg.calibration_capture).lower()}
     imu_pos = 0
+    planter = DetectionPlanter(cfg.plants, ep.frame_times, ep.frame_timestamps_ns, calib.mid.model, cfg.seed)
     ctx = mp.get_context("spawn")
     with RecordingWriter(out / "recording.mcap", calib, meta, image_format=cfg.image_format,
                          jpeg_quality=cfg.jpeg_quality) as writer, \
@@ -293,17 +302,19 @@ def simulate_episode(cfg: SimConfig, out: Path, progress: Progress | None = None
                     imu_pos = end
             writer.write_frame(index, ts, encoded)
             rng = np.random.default_rng([cfg.seed, 999, index])
-            hands = []
+            found = {}
             for key in sorted(vis):
                 person, side = key.split(":")
                 uv, inside, visible = vis[key]
-                d = detect_hand(rng, uv, inside, visible, side, calib.mid.model, det_model)
-                if d is not None:
-                    hands.append(d)
-            write_detection_line(det_file, ts, hands)
+                found[key] = detect_hand(rng, uv, inside, visible, side, calib.mid.model, det_model)
+            if cfg.plants:
+                found = planter.apply(index, found, vis)
+            write_detection_line(det_file, ts, [found[k] for k in sorted(found) if found[k] is not None])
             progress((index + 1) / n, f"frame {index + 1}/{n}")
         if cfg.with_imu and imu_pos < len(imu_ns):
             writer.write_imu(imu_ns[imu_pos:], gyro[imu_pos:], accel[imu_pos:])
+    if cfg.plants:
+        planter.write(out / "reference")
     wall = time.perf_counter() - t_start
     size = (out / "recording.mcap").stat().st_size
     report = {"out": str(out), "frames": n, "seconds": cfg.seconds, "wall_time_s": round(wall, 2),
