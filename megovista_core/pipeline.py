@@ -90,6 +90,10 @@ def run_local(recording: Path, root: Path, plan: Plan | None = None,
 def publish_labels(plan: Plan, runs: Mapping[str, StageRun], out: Path) -> Path:
     """Copy the stages' published artifacts into the label folder and write its manifest.
 
+    Stages are copied in plan order, so a stage may republish a label path of a stage it
+    depends on and its copy wins (the qc stage publishes the hand label files with its masked
+    segments absent, in place of the mano stage's).
+
     Returns:
         The path of ``out/manifest.json``.
     """

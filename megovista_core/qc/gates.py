@@ -10,7 +10,13 @@
   against the visual trajectory's (:mod:`megovista_core.qc.imu_scale`) and the head stage's
   stereo seed against its map; fails at ``|s − 1| > 0.02``;
 * **coverage** — the fraction of frames with a head pose and, per hand, with a confident
-  observation.
+  observation;
+* **track jumps** — the observed keypoints jumping away and back within a second (a track on
+  a bystander's hand or the other hand, a shifted skeleton; :mod:`megovista_core.qc.track_jumps`).
+
+The hand gates (frozen fingers, solver spikes, track jumps) also say which frames of which
+hand they flag (:attr:`GateResult.frames`), so the stage may mask those segments instead of
+failing the episode (:mod:`megovista_core.qc.masking`).
 
 Every gate returns a :class:`GateResult` whose ``detail`` names the failing frames (index
 ranges and timestamps) and the values behind the verdict. Thresholds are parameters.
@@ -27,7 +33,8 @@ from numpy.typing import NDArray
 from megovista_core.eval.audit import AuditParams, finger_speed, frozen_frames, spike_frames, still_frames
 from megovista_core.labels.hands_table import HandsTable
 from megovista_core.qc.imu_scale import ScaleEstimate
-from megovista_core.params import Params
+from megovista_core.qc.track_jumps import jump_segments, stuck_runs
+from megovista_core.params import Params, bad
 
 BoolArray = NDArray[np.bool_]
 
@@ -54,6 +61,18 @@ class QcParams(Params):
         min_head_coverage: fewest frames with a head pose (fraction).
         min_hand_coverage: fewest frames with a confident observation, per hand (fraction).
         max_listed_ranges: frame ranges listed in a gate's detail (the count is always given).
+        frozen_run_min_s: a run of repeated observations (keypoint speed below
+            ``frozen_keypoint_px_per_frame``) at least this long is frozen, whatever the window.
+        jump_factor: a track jump is a step of the observations above this multiple of the
+            track's median step ...
+        jump_min_hand_fraction: ... and above this fraction of the hand's image extent.
+        jump_max_segment_s: ... that comes back within this long.
+        mask_hand_gates: mask the segments the hand gates flag (published with ``present = 0``)
+            instead of failing the episode on them.
+        mask_margin_s: a masked segment also covers this long before and after the flagged
+            frames (the sequence optimiser's smoothing drags its neighbours).
+        max_masked_fraction: the verdict fails when a hand's masked frames exceed this
+            fraction of its present frames.
     """
 
     frozen_speed_mm_per_frame: float = 0.02
@@ -69,6 +88,23 @@ class QcParams(Params):
     min_head_coverage: float = 0.95
     min_hand_coverage: float = 0.5
     max_listed_ranges: int = 20
+    frozen_run_min_s: float = 0.2
+    jump_factor: float = 8.0
+    jump_min_hand_fraction: float = 0.35
+    jump_max_segment_s: float = 1.5
+    mask_hand_gates: bool = True
+    mask_margin_s: float = 0.4
+    max_masked_fraction: float = 0.05
+
+    def validate(self) -> None:
+        for name in ("frozen_run_min_s", "jump_factor", "jump_max_segment_s"):
+            if not getattr(self, name) > 0:
+                raise bad(name, "must be positive")
+        for name in ("mask_margin_s", "jump_min_hand_fraction"):
+            if not getattr(self, name) >= 0:
+                raise bad(name, "must be >= 0")
+        if not 0 <= self.max_masked_fraction <= 1:
+            raise bad("max_masked_fraction", "must be in [0, 1]")
 
     def audit_params(self) -> AuditParams:
         return AuditParams(frozen_speed_mm_per_frame=self.frozen_speed_mm_per_frame,
@@ -86,6 +122,9 @@ class GateResult:
         threshold: the threshold.
         passed: the verdict.
         detail: JSON-ready: failing frames and the values behind the verdict.
+        frames: a hand gate's flagged frames, side -> (T,) bool (not written; what the
+            stage may mask).
+        frame_values: side -> (T,) the measure behind each flagged frame (not written).
     """
 
     name: str
@@ -93,6 +132,8 @@ class GateResult:
     threshold: float
     passed: bool
     detail: dict[str, Any] = field(default_factory=dict)
+    frames: dict[str, BoolArray] = field(default_factory=dict, repr=False)
+    frame_values: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
         v = self.value
@@ -162,12 +203,15 @@ def frozen_fingers_gate(hands: HandsTable, params: QcParams = QcParams(),
                               "keypoint_threshold_px_per_frame": params.frozen_keypoint_px_per_frame,
                               "window_s": params.frozen_window_s, "hands": {}}
     total = 0
+    flagged: dict[str, BoolArray] = {}
+    measure: dict[str, np.ndarray] = {}
     for side in sorted(hands):
         tr = hands[side]
         present = tr.present & np.isfinite(tr.joints).all(axis=(1, 2))
         tr_ok = type(tr)(tr.timestamps_ns, present, np.nan_to_num(tr.joints), tr.confidence)
         fz = frozen_frames(tr_ok, ap) if len(tr_ok) else np.zeros(0, bool)
         sp = _speed(tr_ok.joints, present, 1e3)
+        value = sp.copy()
         info: dict[str, Any] = {"frozen_label_frames": int(fz.sum())}
         kp = None if keypoints is None else keypoints.get(side)
         if kp is not None and len(kp) == len(tr):
@@ -176,6 +220,10 @@ def frozen_fingers_gate(hands: HandsTable, params: QcParams = QcParams(),
             ks, kok = finger_speed(kp_ok, seen)
             fz_obs = still_frames(ks, kok, seen, tr.timestamps_ns, params.frozen_window_s,
                                   params.frozen_keypoint_px_per_frame) & present
+            run, run_speed = stuck_runs(kp, tr.timestamps_ns, px_per_frame=params.frozen_keypoint_px_per_frame,
+                                        min_s=params.frozen_run_min_s)
+            fz_obs |= run & present
+            value = np.where(fz_obs, np.where(np.isfinite(run_speed), run_speed, ks), value)
             info["frozen_observation_frames"] = int(fz_obs.sum())
             info["median_keypoint_speed_px_per_frame"] = _median(_speed(kp_ok, seen))
             fz = fz | fz_obs
@@ -189,8 +237,9 @@ def frozen_fingers_gate(hands: HandsTable, params: QcParams = QcParams(),
                                                    if np.isfinite(seg).any() else None)
         detail["hands"][side] = {"frozen_frames": n, **info, "ranges": ranges,
                                  "median_finger_speed_mm_per_frame": _median(sp)}
+        flagged[side], measure[side] = fz, value
     return GateResult("frozen_fingers", float(total), float(params.max_frozen_frames),
-                      total <= params.max_frozen_frames, detail)
+                      total <= params.max_frozen_frames, detail, flagged, measure)
 
 
 def solver_spikes_gate(hands: HandsTable, residuals: dict[str, np.ndarray] | None = None,
@@ -211,12 +260,15 @@ def solver_spikes_gate(hands: HandsTable, residuals: dict[str, np.ndarray] | Non
                               "spike_angle_deg": params.spike_angle_deg,
                               "residual_factor": params.residual_factor, "hands": {}}
     total = 0
+    flagged: dict[str, BoolArray] = {}
+    measure: dict[str, np.ndarray] = {}
     for side in sorted(hands):
         tr = hands[side]
         present = tr.present & np.isfinite(tr.joints).all(axis=(1, 2))
         tr_ok = type(tr)(tr.timestamps_ns, present, np.nan_to_num(tr.joints), tr.confidence)
         jump = spike_frames(tr_ok, ap) & present if len(tr_ok) else np.zeros(0, bool)
         res_flag = np.zeros(len(tr), bool)
+        ratio = np.full(len(tr), np.nan)
         info: dict[str, Any] = {}
         if residuals is not None and side in residuals:
             r = np.asarray(residuals[side], dtype=np.float64)
@@ -226,16 +278,58 @@ def solver_spikes_gate(hands: HandsTable, residuals: dict[str, np.ndarray] | Non
             if ok.any():
                 med = float(np.median(r[ok]))
                 res_flag = ok & (r > params.residual_factor * med)
+                if med > 0:
+                    ratio = np.where(ok, r / med, np.nan)
                 info = {"residual_median": round(med, 6),
                         "residual_max_ratio": round(float(np.max(r[ok]) / med), 4) if med > 0 else None}
-        flagged = jump | res_flag
-        n = int(flagged.sum())
+        flagged_side = jump | res_flag
+        if (jump & ~res_flag).any():
+            ratio = np.where(jump & ~np.isfinite(ratio), params.spike_factor, ratio)
+        n = int(flagged_side.sum())
         total += n
         detail["hands"][side] = {"spike_frames": n, "out_and_back": frame_ranges(jump, tr.timestamps_ns, params.max_listed_ranges),
                                  "residual": frame_ranges(res_flag, tr.timestamps_ns, params.max_listed_ranges),
                                  **info}
+        flagged[side], measure[side] = flagged_side, ratio
     return GateResult("solver_spikes", float(total), float(params.max_spike_frames),
-                      total <= params.max_spike_frames, detail)
+                      total <= params.max_spike_frames, detail, flagged, measure)
+
+
+def track_jumps_gate(hands: HandsTable, keypoints: dict[str, np.ndarray],
+                     params: QcParams = QcParams()) -> GateResult:
+    """Segments where a hand's observations jumped away and came back
+    (:func:`megovista_core.qc.track_jumps.jump_segments`) while the hand is published.
+
+    Args:
+        hands: the label hand table (for the frames and ``present``).
+        keypoints: side -> (T, 21, 2) observed MID keypoints (NaN where not observed).
+        params: thresholds.
+
+    Returns:
+        value: flagged frames over all hands; threshold: 0.
+    """
+    detail: dict[str, Any] = {"jump_factor": params.jump_factor,
+                              "jump_min_hand_fraction": params.jump_min_hand_fraction,
+                              "max_segment_s": params.jump_max_segment_s, "hands": {}}
+    total = 0
+    flagged: dict[str, BoolArray] = {}
+    measure: dict[str, np.ndarray] = {}
+    for side in sorted(hands):
+        tr = hands[side]
+        kp = keypoints.get(side)
+        if kp is None or len(kp) != len(tr):
+            continue
+        fl, size = jump_segments(kp, tr.timestamps_ns, jump_factor=params.jump_factor,
+                                 jump_min_hand_fraction=params.jump_min_hand_fraction,
+                                 max_segment_s=params.jump_max_segment_s)
+        fl &= tr.present
+        total += int(fl.sum())
+        ranges = frame_ranges(fl, tr.timestamps_ns, params.max_listed_ranges)
+        for r in ranges:
+            r["jump_px"] = round(float(np.nanmax(size[r["frames"][0]:r["frames"][1] + 1])), 2)
+        detail["hands"][side] = {"jump_frames": int(fl.sum()), "ranges": ranges}
+        flagged[side], measure[side] = fl, size
+    return GateResult("track_jumps", float(total), 0.0, total == 0, detail, flagged, measure)
 
 
 def fitted_scale_gate(imu: ScaleEstimate | None, seed_scale: float | None,

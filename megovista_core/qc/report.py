@@ -1,5 +1,7 @@
-"""``qc.json`` (DESIGN 4.4): ``{"verdict": "pass"|"fail", "gates": [{"name", "value",
-"threshold", "passed", "detail"}]}``. Only ``pass`` publishes."""
+"""``qc.json`` (DESIGN 4.4, 6): ``{"verdict": "pass"|"fail", "gates": [{"name", "value",
+"threshold", "passed", "detail"}], "masked": [{"hand", "first_timestamp_ns",
+"last_timestamp_ns", "gate", "value", "frames"}]}``. Only ``pass`` publishes; ``masked`` lists
+the hand segments held back (published with ``present = 0``, :mod:`megovista_core.qc.masking`)."""
 
 from __future__ import annotations
 
@@ -21,9 +23,11 @@ class QcReport:
 
     Attributes:
         gates: every gate's result, in the order they ran.
+        masked: the masked hand segments (``qc.json``'s ``masked`` entries).
     """
 
     gates: list[GateResult] = field(default_factory=list)
+    masked: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def verdict(self) -> str:
@@ -36,7 +40,8 @@ class QcReport:
         return [g.name for g in self.gates if not g.passed]
 
     def to_dict(self) -> dict[str, Any]:
-        return {"verdict": self.verdict, "gates": [g.to_dict() for g in self.gates]}
+        return {"verdict": self.verdict, "gates": [g.to_dict() for g in self.gates],
+                "masked": list(self.masked)}
 
     def write(self, path: str | Path) -> Path:
         """Write ``qc.json`` (or the given file); returns its path."""
@@ -76,7 +81,11 @@ def read_qc_json(path: str | Path) -> QcReport:
             raise InputError(f"gate {i} lacks one of {', '.join(GATE_KEYS)}", topic=str(p),
                              field=f"gates[{i}]", rule="DESIGN 4.4")
         gates.append(GateResult(g["name"], g["value"], g["threshold"], bool(g["passed"]), g["detail"]))
-    report = QcReport(gates)
+    masked = d.get("masked", [])
+    if not isinstance(masked, list) or not all(isinstance(m, dict) for m in masked):
+        raise InputError("qc.json's masked must be a list of segments", topic=str(p), field="masked",
+                         rule="DESIGN 6")
+    report = QcReport(gates, masked)
     if report.verdict != d["verdict"]:
         raise InputError(f"verdict {d['verdict']!r} disagrees with the gates", topic=str(p),
                          field="verdict", rule="pass iff every gate passed")
