@@ -123,11 +123,33 @@ class Heartbeat:
             self.abort = "canceled"
 
     def _loop(self) -> None:
+        down: tuple[float, object, str] | None = None  # since (monotonic, wall), why
         while not self._stop.wait(self.ctx.settings.heartbeat_s):
             try:
                 self.beat()
-            except Exception:  # a database blip: the lease outlives several beats
-                log.warning("heartbeat of run %s failed", self.run_id, exc_info=True)
+            except Exception as e:  # a database blip: the lease outlives several beats
+                if down is None:
+                    down = (time.monotonic(), utcnow(), public_reason(e))
+                log.warning("heartbeat of run %s failed (%s)", self.run_id, public_reason(e))
+                continue
+            if down is not None:
+                self._outage(*down)
+                down = None
+
+    def _outage(self, since_s: float, since, reason: str) -> None:
+        """The heartbeats failed for a while and work again: record it on the episode (the run
+        kept its lease when ``abort`` is not ``lost``)."""
+        detail = {"seconds": round(time.monotonic() - since_s, 1), "since": since.isoformat() + "Z",
+                  "reason": reason, "lease_kept": self.abort != "lost"}
+        log.warning("run %s: the database was unreachable for %.1f s", self.run_id, detail["seconds"])
+        try:
+            with self.ctx.db.session() as s:
+                ep = s.get(Episode, self.episode_id)
+                stage = s.scalar(select(StageRun.stage).where(StageRun.id == self.run_id))
+                if ep is not None:
+                    orchestrator.record_event(s, ep, "database:unreachable", stage=stage, detail=detail)
+        except Exception:
+            log.warning("recording the database outage of run %s failed", self.run_id, exc_info=True)
 
     def __enter__(self) -> "Heartbeat":
         self._thread.start()

@@ -59,17 +59,52 @@ class Outbox:
     revoke: list[str] = field(default_factory=list)
 
     def flush(self, ctx: ServiceContext) -> None:
+        """Send the messages. A send the broker refuses (down, restarting) does not fail the
+        caller, whose transaction has committed: the run is marked unsent (``dispatched_at``
+        cleared, a ``dispatch:failed`` event), so the reconciler's next pass sends it; a refused
+        webhook is sent by the reconciler when its next attempt is due."""
+        unsent = []
         for episode_id, stage, mid in self.stages:
-            ctx.dispatcher.send_stage(episode_id, stage, mid)
+            try:
+                ctx.dispatcher.send_stage(episode_id, stage, mid)
+            except Exception as e:
+                log.warning("sending %s of %s failed (%s: %s); the reconciler re-sends it", stage,
+                            episode_id, type(e).__name__, e)
+                unsent.append((episode_id, stage, mid, f"{type(e).__name__}: the broker did not accept it"))
         for d in self.webhooks:
             if d is not None:
-                ctx.dispatcher.send_webhook(d)
+                try:
+                    ctx.dispatcher.send_webhook(d)
+                except Exception as e:
+                    log.warning("sending webhook delivery %s failed (%s); the reconciler re-sends it", d,
+                                type(e).__name__)
         if self.revoke:
             try:
                 ctx.dispatcher.revoke(self.revoke)
             except Exception:  # best effort
                 log.warning("revoking %d messages failed", len(self.revoke), exc_info=True)
         self.stages.clear(), self.webhooks.clear(), self.revoke.clear()
+        if unsent:
+            _mark_unsent(ctx, unsent)
+
+
+def _mark_unsent(ctx: ServiceContext, unsent: list[tuple[str, str, str, str]]) -> None:
+    """Clear ``dispatched_at`` of runs whose message was refused (the reconciler sends a
+    queued run without one on its next pass) and record why."""
+    try:
+        with ctx.db.session() as s:
+            for episode_id, stage, mid, reason in unsent:
+                r = s.execute(update(StageRun)
+                              .where(StageRun.episode_id == episode_id, StageRun.stage == stage,
+                                     StageRun.celery_id == mid, StageRun.status == QUEUED)
+                              .values(dispatched_at=None, message="not sent (broker unavailable); "
+                                                                  "the reconciler sends it")
+                              .execution_options(synchronize_session=False))
+                ep = s.get(Episode, episode_id)
+                if r.rowcount == 1 and ep is not None:
+                    record_event(s, ep, "dispatch:failed", stage=stage, detail={"reason": reason})
+    except Exception:  # the database too: the reconciler's resend_after_s still finds them
+        log.warning("recording %d unsent messages failed", len(unsent), exc_info=True)
 
 
 def drives(ctx: ServiceContext, ep: Episode) -> bool:

@@ -25,6 +25,8 @@ import socket
 import threading
 
 from celery import Celery
+from sqlalchemy.exc import InterfaceError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 
 from megovista_core.plan import Plan
 from services.broker import RECONCILE_TASK, WEBHOOK_TASK, CeleryDispatcher, stage_task_name
@@ -35,6 +37,8 @@ from services.settings import ServiceSettings
 from services.webhooks import deliver
 
 log = logging.getLogger(__name__)
+
+DB_UNAVAILABLE = (OperationalError, InterfaceError, PoolTimeout)
 
 
 def register_tasks(app: Celery, settings: ServiceSettings, plan: Plan) -> None:
@@ -55,7 +59,16 @@ def register_tasks(app: Celery, settings: ServiceSettings, plan: Plan) -> None:
                   max_retries=None, ignore_result=True, shared=False)
         def run_stage_task(self, episode_id: str) -> str:
             owner = f"{socket.gethostname()}:{os.getpid()}:{self.request.id}"
-            res = execute_stage(context(), episode_id, stage, owner=owner)
+            try:
+                res = execute_stage(context(), episode_id, stage, owner=owner)
+            except DB_UNAVAILABLE as e:
+                # the database restarting: the message comes back later (acknowledging it
+                # would leave a queued run to the reconciler's resend_after_s); a run this
+                # task leased keeps its lease until it expires and the reconciler re-sends it
+                delay = min(60.0, settings.retry_backoff_s * 2.0 ** min(self.request.retries, 6))
+                log.warning("stage %s of %s: the database did not answer (%s); again in %.0f s", stage,
+                            episode_id, type(e).__name__, delay)
+                raise self.retry(countdown=delay, max_retries=None)
             log.info("stage %s of %s: %s %s", stage, episode_id, res.outcome.value, res.detail)
             if res.outcome == Outcome.RETRY:
                 raise self.retry(countdown=res.retry_in_s, max_retries=None)

@@ -7,6 +7,7 @@ import logging
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse
+from sqlalchemy import exc as sa_exc
 
 from megovista_core import __version__
 from megovista_core.errors import InputError, TransientError
@@ -50,6 +51,22 @@ def create_app(ctx: ServiceContext) -> FastAPI:
         log.exception("%s %s failed", r.method, r.url.path)
         return JSONResponse({"detail": {"message": "internal error; the server log has the details",
                                         "kind": "internal"}}, status_code=500)
+
+    @app.exception_handler(sa_exc.DBAPIError)
+    async def _database(r: Request, e: sa_exc.DBAPIError) -> JSONResponse:
+        # the database restarting or unreachable is a 503 to retry, not an internal error
+        if isinstance(e, (sa_exc.OperationalError, sa_exc.InterfaceError)) or e.connection_invalidated:
+            log.warning("%s %s: the database did not answer (%s)", r.method, r.url.path, type(e.orig).__name__)
+            return JSONResponse({"detail": {"message": "the database is unavailable; retry later",
+                                            "kind": "unavailable"}}, status_code=503,
+                                headers={"Retry-After": "5"})
+        return await _internal(r, e)
+
+    @app.exception_handler(sa_exc.TimeoutError)
+    async def _pool_timeout(r: Request, e: sa_exc.TimeoutError) -> JSONResponse:
+        log.warning("%s %s: no database connection free in time", r.method, r.url.path)
+        return JSONResponse({"detail": {"message": "the database is busy; retry later", "kind": "unavailable"}},
+                            status_code=503, headers={"Retry-After": "2"})
 
     @app.exception_handler(Conflict)
     async def _conflict(_r: Request, e: Conflict) -> JSONResponse:

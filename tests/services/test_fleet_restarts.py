@@ -111,8 +111,14 @@ def test_broker_restart_losing_every_message_is_healed_and_the_episode_publishes
         dv.delete_bucket(s3_endpoint, bucket)
 
 
+@pytest.mark.parametrize("stage_ends", ["after", "during"])
 def test_postgres_restart_mid_stage_is_ridden_out_and_the_episode_publishes_once(
-        redis_broker, s3_endpoint: str, tmp_path: Path, recording: Path) -> None:
+        stage_ends: str, redis_broker, s3_endpoint: str, tmp_path: Path, recording: Path) -> None:
+    """``after``: the stage holds past the outage (its heartbeats fail, then work again: the
+    lease is kept and a ``database:unreachable`` event records the gap). ``during``: the stage
+    finishes while the database is away, so it cannot record its success: the task is retried,
+    the lease runs out and the reconciler re-sends the run (a ``lease:expired`` event), which
+    runs again (or reuses the artifacts, when they were stored before the outage hit)."""
     outage_s = float(os.environ.get("MEGOVISTA_FAULT_PG_OUTAGE_S", "6"))
     pg_server = _private_postgres()
     pg = dv.create_postgres_database(pg_server.admin_url, "megovista")
@@ -130,7 +136,8 @@ def test_postgres_restart_mid_stage_is_ridden_out_and_the_episode_publishes_once
         workers = [fleet.start_worker(f"w{i}-{uuid.uuid4().hex[:4]}") for i in range(2)]
         for w in workers:
             fleet.wait_ready(w)
-        eid, r = upload(client, key, recording, parts=1, params={"brightness": {"hold_s": 3.0}})
+        hold_s = outage_s + 4 if stage_ends == "after" else 1.5
+        eid, r = upload(client, key, recording, parts=1, params={"brightness": {"hold_s": hold_s}})
         assert r.status_code == 202, r.text
         _holding(client, key, eid)
         pg_server.stop("immediate")  # every connection cut at once
@@ -145,14 +152,22 @@ def test_postgres_restart_mid_stage_is_ridden_out_and_the_episode_publishes_once
         t_up = time.monotonic()
         e = _published_once(client, key, eid, ctx)
         healed_s = time.monotonic() - t_up
-        outages = _events(ctx, eid, "database:unreachable")
-        assert outages and outages[0].stage == "brightness", [x.kind for x in outages]
-        assert outages[0].detail["seconds"] >= 0.5 * outage_s, outages[0].detail
+        if stage_ends == "after":
+            outages = _events(ctx, eid, "database:unreachable")
+            assert len(outages) == 1 and outages[0].stage == "brightness", [x.kind for x in outages]
+            assert outages[0].detail["lease_kept"], outages[0].detail
+            assert outages[0].detail["seconds"] >= 0.5 * outage_s, outages[0].detail
+            seen = outages[0].detail
+        else:
+            lost = _events(ctx, eid, "lease:expired")
+            assert len(lost) == 1 and lost[0].stage == "brightness", [x.detail for x in lost]
+            assert {s["name"]: s["attempt"] for s in e["stages"]}["brightness"] == 2
+            seen = lost[0].detail
         for w in workers:
             assert w.alive(), w.log()[-3000:]
         assert client.get("/readyz").status_code == 200
-        print(f"\nPostgreSQL down {outage_s:.0f} s mid-stage: published {healed_s:.1f} s after its restart; "
-              f"outage recorded {outages[0].detail}; stages { {s['name']: s['attempt'] for s in e['stages']} }")
+        print(f"\nPostgreSQL down {outage_s:.0f} s, stage ends {stage_ends} it: published {healed_s:.1f} s "
+              f"after its restart; recorded {seen}; stages { {s['name']: s['attempt'] for s in e['stages']} }")
     finally:
         fleet.stop_all()
         ctx.close()

@@ -158,3 +158,39 @@ def test_a_task_that_died_before_dispatching_its_successors_is_healed(env) -> No
     _deliver_all(ctx, box)
     with ctx.db.session() as s:
         assert s.get(Episode, eid).state == "published"
+
+
+def test_a_send_the_broker_refuses_is_marked_unsent_and_the_next_pass_sends_it(env) -> None:
+    """The broker down when a finished stage dispatches the next ones: the caller does not fail
+    (its transaction committed), the runs lose their ``dispatched_at`` with a
+    ``dispatch:failed`` event, and the reconciler's next pass — long before resend_after_s —
+    sends them."""
+    from services.models import Event
+
+    ctx, box, eid = env
+    assert _deliver_all(ctx, box) == [("ingest", Outcome.SUCCEEDED), ("brightness", Outcome.SUCCEEDED),
+                                      ("imu", Outcome.SUCCEEDED), ("motion", Outcome.SUCCEEDED),
+                                      ("qc", Outcome.SUCCEEDED)]
+    orchestrator.restart(ctx, eid, "imu")
+    box.take()
+    with ctx.db.session() as s:  # as if imu's message had never been sent
+        s.execute(update(StageRun).where(StageRun.episode_id == eid, StageRun.stage == "imu")
+                  .values(status="pending"))
+    refused = []
+
+    def refuse(episode_id, stage, message_id, countdown=0.0):
+        refused.append(stage)
+        raise ConnectionError("Error 111 connecting to 127.0.0.1:6379. Connection refused.")
+
+    box.send_stage = refuse
+    try:
+        assert orchestrator.advance(ctx, eid) == ["imu"]  # no exception for the caller
+    finally:
+        del box.send_stage
+    assert refused == ["imu"]
+    run = _run(ctx, eid, "imu")
+    assert run.status == "queued" and run.dispatched_at is None
+    with ctx.db.session() as s:
+        ev = s.scalars(select(Event).where(Event.episode_id == eid, Event.kind == "dispatch:failed")).all()
+        assert [(e.stage, e.detail["reason"]) for e in ev] == [("imu", "ConnectionError: the broker did not accept it")]
+    assert reconcile(ctx).lost == [f"{eid}/imu"] and [m[1] for m in box.take()] == ["imu"]
