@@ -1,6 +1,6 @@
 """QC over the whole pipeline (issue 6's done-when): a clean 20 s episode passes; the same
 episode with its baselines scaled by 1.05 fails the fitted-scale gate; with the detector stuck
-for 2 s it fails the frozen-finger gate.
+for 2 s its stuck stretch is masked and the masked share fails the episode.
 
 20 s because the IMU route needs that much motion to be conclusive (its 1σ ≈ 0.015 on 6 s);
 small images and 30 fps keep it to a few minutes, and the clean and stuck runs share their
@@ -64,6 +64,10 @@ def test_detector_stuck_for_2_s_fails_the_frozen_finger_gate(episode: Path, tmp_
     stuck.write_text("\n".join(json.dumps(x) for x in lines) + "\n")
     qc = _qc(episode / "recording.mcap", stuck, tmp_path / "labels", episode / "work")
     gate = qc["frozen_fingers"]
-    assert qc["verdict"] == "fail" and not gate["passed"]
     frames = [r["frames"] for h in gate["detail"]["hands"].values() for r in h["ranges"]]
     assert any(a >= start - 3 and b <= start + 63 and b - a >= 25 for a, b in frames), frames
+    # the stuck stretch is masked (DESIGN 6), and 2 s of 20 s is over the masked share: fail
+    masked = json.loads((tmp_path / "labels" / "qc.json").read_text())["masked"]
+    assert any(m["gate"] == "frozen_fingers" and m["frames"][0] <= start + 3 and m["frames"][1] >= start + 57
+               for m in masked), masked
+    assert qc["verdict"] == "fail" and not qc["masked_share"]["passed"]
