@@ -18,7 +18,6 @@ import hashlib
 import json
 import os
 import shutil
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -91,6 +90,7 @@ def service_load(episodes: int = 20, clients: int = 20, workers: int = 2, parts:
             fleet.wait_ready(p)
         h = {"Authorization": f"Bearer {key}"}
         lat: dict[str, list[float]] = {}
+        srv: dict[str, list[float]] = {}
         errors: list[str] = []
         lock = threading.Lock()
         ids: list[str] = []
@@ -102,11 +102,15 @@ def service_load(episodes: int = 20, clients: int = 20, workers: int = 2, parts:
             t0 = time.perf_counter()
             r = c.request(method, base + path, headers=h, timeout=60, **kw)
             dt_ = time.perf_counter() - t0
+            timing = r.headers.get("server-timing", "")
+            server = float(timing.split("dur=")[1]) / 1000 if "dur=" in timing else None
             with lock:
                 lat.setdefault(what, []).append(dt_)
                 if what in ("get", "list"):  # reads, by phase: while uploads commit, or after
-                    lat.setdefault("reads_during_uploads" if not uploaded.is_set() else
-                                   "reads_while_workers_run", []).append(dt_)
+                    phase = "reads_during_uploads" if not uploaded.is_set() else "reads_while_workers_run"
+                    lat.setdefault(phase, []).append(dt_)
+                    if server is not None:  # the API's own time (Server-Timing), without the
+                        srv.setdefault(phase, []).append(server)  # clients' queueing
                 if r.status_code >= 500:
                     errors.append(f"{method} {path} {r.status_code}")
             return r
@@ -176,6 +180,8 @@ def service_load(episodes: int = 20, clients: int = 20, workers: int = 2, parts:
                                    "p99": round(1000 * _pct(v, 0.99), 1), "max": round(1000 * max(v), 1)}
                                for k, v in sorted(lat.items())},
             "read_latency_ms_p50_p99": [round(1000 * _pct(reads, 0.5), 1), round(1000 * _pct(reads, 0.99), 1)],
+            "server_side_read_ms": {k: {"n": len(v), "p50": round(1000 * _pct(v, 0.5), 1),
+                                        "p99": round(1000 * _pct(v, 0.99), 1)} for k, v in sorted(srv.items())},
             "load_average_1m": round(os.getloadavg()[0], 2), "cpus": os.cpu_count(),
         }
     finally:

@@ -102,7 +102,7 @@ def build_context(settings: ServiceSettings,
     store = open_store(settings.store_url, endpoint_url=settings.s3_endpoint_url,
                        region=settings.s3_region, access_key=settings.s3_access_key,
                        secret_key=settings.s3_secret_key, create_bucket=create_bucket)
-    db = Database(settings.database_url)
+    db = Database(settings.database_url, pool_size=settings.db_pool_size)
     if not hasattr(dispatcher, "send_stage"):
         dispatcher = dispatcher(settings, plan)  # type: ignore[operator]
     return ServiceContext(settings, db, store, plan, dispatcher, plugins)  # type: ignore[arg-type]

@@ -29,12 +29,15 @@ def migrations_dir() -> Path:
     raise FileNotFoundError("no migrations folder: set MEGOVISTA_MIGRATIONS_DIR")
 
 
-def make_engine(url: str, single_connection: bool = False) -> Engine:
+def make_engine(url: str, single_connection: bool = False, pool_size: int = 20) -> Engine:
     """An engine for ``url``; SQLite gets WAL, a busy timeout and foreign keys.
 
     Args:
         url: SQLAlchemy URL.
         single_connection: no pool (a connection per use, closed after): migrations, tools.
+        pool_size: connections kept open (a server's pool, PostgreSQL). Under the API's
+            concurrency a small pool (it was 5) closes and reopens an overflow connection
+            on nearly every request — a connect costs more than the queries it serves.
     """
     extra: dict = {"poolclass": NullPool} if single_connection else {}
     if url.startswith("sqlite"):
@@ -51,7 +54,7 @@ def make_engine(url: str, single_connection: bool = False) -> Engine:
         return engine
     if single_connection:
         return create_engine(url, **extra)
-    return create_engine(url, pool_pre_ping=True, pool_size=5, max_overflow=10)
+    return create_engine(url, pool_pre_ping=True, pool_size=pool_size, max_overflow=pool_size)
 
 
 class Database:
@@ -59,11 +62,12 @@ class Database:
 
     Args:
         url: SQLAlchemy URL.
+        pool_size: see :func:`make_engine`.
     """
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, pool_size: int = 20) -> None:
         self.url = url
-        self.engine = make_engine(url)
+        self.engine = make_engine(url, pool_size=pool_size)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
 
     @property

@@ -63,6 +63,11 @@ class ServiceSettings:
             reconciler and its parts deleted.
         rate_limit_per_s, rate_limit_burst: requests per second (a token bucket per API key and
             API process) and the bucket's size; 0 disables. Above it: 429 with Retry-After.
+        auth_cache_s: an API process keeps a verified key's principal this long (by the key's
+            SHA-256; 0 disables), so most requests skip the key lookup; a key revoked
+            elsewhere stops working within this time (at once in the revoking process).
+        db_pool_size: database connections an API or worker process keeps open (as many
+            again may open under bursts); the API serves up to 40 requests at once.
         metrics_token: a bearer token for ``/metrics`` (fleet-wide numbers, for Prometheus);
             an admin-scoped API key sees its own project's numbers. ``None``: only admin keys.
         create_bucket: ``megovista serve`` creates the S3 bucket when missing (else it refuses
@@ -103,6 +108,8 @@ class ServiceSettings:
     upload_expiry_s: float = 24 * 3600.0
     rate_limit_per_s: float = 20.0
     rate_limit_burst: int = 200
+    auth_cache_s: float = 5.0
+    db_pool_size: int = 20
     metrics_token: str | None = None
     create_bucket: bool = True
     validate_decode: str = "sample"

@@ -58,12 +58,34 @@ def qc_view(qc: QcResult | None) -> dict[str, Any] | None:
                 "at": iso(qc.override_at)}}
 
 
-def episode_view(ctx: ServiceContext, s: Session, ep: Episode, full: bool = True) -> dict[str, Any]:
+def load_episode_full(s: Session, project: str, episode_id: str
+                      ) -> tuple[Episode, tuple[list[StageRun], QcResult | None]] | None:
+    """The project's episode with its stage runs and QC result in one query (one database
+    round trip for a poll of ``GET /v1/episodes/{id}``), for :func:`episode_view`'s
+    ``prefetched``; None when it is not the project's."""
+    if len(episode_id) > 32:
+        return None
+    rows = s.execute(select(Episode, StageRun, QcResult)
+                     .outerjoin(StageRun, StageRun.episode_id == Episode.id)
+                     .outerjoin(QcResult, QcResult.episode_id == Episode.id)
+                     .where(Episode.id == episode_id)).all()
+    if not rows or rows[0][0].project != project:
+        return None
+    return rows[0][0], ([r[1] for r in rows if r[1] is not None], rows[0][2])
+
+
+def episode_view(ctx: ServiceContext, s: Session, ep: Episode, full: bool = True,
+                 prefetched: tuple[list[StageRun], QcResult | None] | None = None) -> dict[str, Any]:
     """The API's episode object (a deduplicated upload shows its original's processing: state,
     stages, QC, labels; its own name, metadata, ``created_at`` and ``committed_at``, and
-    ``finished_at``/``published_at`` no earlier than its own commit)."""
+    ``finished_at``/``published_at`` no earlier than its own commit).
+
+    ``prefetched``: ``ep``'s stage runs and QC result (:func:`load_episode_full`), used when
+    ``ep`` is not a duplicate."""
     requested = ep
     ep = resolve(s, ep)
+    if ep is not requested:
+        prefetched = None
     out: dict[str, Any] = {
         "id": requested.id, "project": ep.project, "name": requested.name, "metadata": requested.meta,
         "state": ep.state, "duplicate_of": requested.duplicate_of, "sha256": ep.sha256,
@@ -77,7 +99,9 @@ def episode_view(ctx: ServiceContext, s: Session, ep: Episode, full: bool = True
     }
     if not full:
         return out
-    runs = {r.stage: r for r in s.scalars(select(StageRun).where(StageRun.episode_id == ep.id))}
+    run_rows = prefetched[0] if prefetched is not None else \
+        s.scalars(select(StageRun).where(StageRun.episode_id == ep.id))
+    runs = {r.stage: r for r in run_rows}
     out["stages"] = [stage_view(runs[n]) for n in (ep.plan or []) if n in runs]
     out["progress"] = round(sum(r.progress for r in runs.values()) / max(1, len(ep.plan or [])), 1)
     t0, t1 = ep.committed_at, ep.finished_at
@@ -87,7 +111,7 @@ def episode_view(ctx: ServiceContext, s: Session, ep: Episode, full: bool = True
         "stages_s": {n: runs[n].wall_time_s for n in (ep.plan or []) if n in runs},
     }
     out["params"] = ep.params
-    out["qc"] = qc_view(s.get(QcResult, ep.id))
+    out["qc"] = qc_view(prefetched[1] if prefetched is not None else s.get(QcResult, ep.id))
     out["recording"] = ep.recording_summary
     if ep.state == "uploading":
         parts = list(s.scalars(select(UploadPart).where(UploadPart.episode_id == ep.id)

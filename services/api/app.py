@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import time
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -23,6 +24,28 @@ log = logging.getLogger(__name__)
 def _error_body(e: InputError) -> dict:
     return {"detail": {"message": e.message, "topic": e.topic, "field": e.field, "rule": e.rule,
                        "text": str(e)}}
+
+
+class ServerTiming:
+    """Adds ``Server-Timing: app;dur=<ms>`` (request received to response headers, in this
+    process) to every HTTP response: a client tells the server's time from its own queueing."""
+
+    def __init__(self, app) -> None:
+        self.app = app
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+
+        async def timed(message) -> None:
+            if message["type"] == "http.response.start":
+                dur = f"app;dur={1000 * (time.perf_counter() - t0):.1f}".encode()
+                message = {**message, "headers": [*message.get("headers", []), (b"server-timing", dur)]}
+            await send(message)
+
+        await self.app(scope, receive, timed)
 
 
 def create_app(ctx: ServiceContext) -> FastAPI:
@@ -83,6 +106,7 @@ def create_app(ctx: ServiceContext) -> FastAPI:
     for r in (episodes.router, labels.router, exports.router, qc.router, health.router):
         app.include_router(r)
     app.include_router(review.router)  # what the dashboard needs beyond the rest
+    app.add_middleware(ServerTiming)
 
     @app.get("/dashboard", response_class=HTMLResponse, include_in_schema=False)
     def dashboard() -> str:

@@ -7,7 +7,9 @@ from typing import Annotated, Callable
 from fastapi import Depends, HTTPException, Request
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 
-from services.auth import Principal, authenticate
+from starlette.concurrency import run_in_threadpool
+
+from services.auth import Principal, authenticate, recently_verified
 from services.limits import retry_after_header
 from services.context import ServiceContext
 
@@ -15,7 +17,10 @@ _bearer = HTTPBearer(auto_error=False)
 _header = APIKeyHeader(name="X-API-Key", auto_error=False)
 
 
-def get_ctx(request: Request) -> ServiceContext:
+# The dependencies are ``async`` and do no blocking work on the event loop (a key not verified
+# recently is looked up on a worker thread): a sync dependency costs a thread-pool hop per
+# request each, which under load cost more than the endpoint itself.
+async def get_ctx(request: Request) -> ServiceContext:
     return request.app.state.ctx
 
 
@@ -26,10 +31,13 @@ def presented_key(bearer: HTTPAuthorizationCredentials | None, header: str | Non
     return bearer.credentials if bearer is not None else header
 
 
-def _principal(request: Request, ctx: CtxDep,
-               bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
-               header: Annotated[str | None, Depends(_header)]) -> Principal:
-    p = authenticate(ctx.db, presented_key(bearer, header))
+async def _principal(request: Request, ctx: CtxDep,
+                     bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+                     header: Annotated[str | None, Depends(_header)]) -> Principal:
+    key, ttl = presented_key(bearer, header), ctx.settings.auth_cache_s
+    p = recently_verified(ctx.db, key) if ttl > 0 else None
+    if p is None:
+        p = await run_in_threadpool(authenticate, ctx.db, key, ttl)
     if p is None:
         raise HTTPException(401, "missing, unknown or revoked API key",
                             headers={"WWW-Authenticate": "Bearer"})
@@ -43,7 +51,7 @@ def _principal(request: Request, ctx: CtxDep,
 def require(scope: str) -> Callable[..., Principal]:
     """A dependency that returns the principal when it has ``scope`` (or admin)."""
 
-    def dep(p: Annotated[Principal, Depends(_principal)]) -> Principal:
+    async def dep(p: Annotated[Principal, Depends(_principal)]) -> Principal:
         if not p.has(scope):
             raise HTTPException(403, f"this key lacks the {scope!r} scope")
         return p

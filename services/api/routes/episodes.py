@@ -17,7 +17,7 @@ from services.api.schemas import (CommitBody, CommitOut, EpisodeCreate, EpisodeL
                                   PartOut, RestartBody)
 from services.context import ServiceContext
 from services.models import EPISODE_STATES, Episode, QcResult
-from services.views import episode_view, get_episode
+from services.views import episode_view, get_episode, load_episode_full
 
 router = APIRouter(prefix="/v1/episodes", tags=["episodes"])
 
@@ -142,8 +142,11 @@ def _naive(t: dt.datetime) -> dt.datetime:
 @router.get("/{episode_id}", response_model=EpisodeOut,
             summary="State, per-stage progress (0-100) and timings, last_error with its stage")
 def get(episode_id: str, ctx: CtxDep, p: Reader) -> dict:
-    load(ctx, p.project, episode_id)
-    return view(ctx, episode_id)
+    with ctx.db.session() as s:  # one session and, unless a duplicate, one query per poll
+        found = load_episode_full(s, p.project, episode_id)
+        if found is None:
+            raise HTTPException(404, f"no episode {episode_id}")
+        return episode_view(ctx, s, found[0], prefetched=found[1])
 
 
 def _not_alias(ep: Episode) -> None:
