@@ -43,13 +43,21 @@ def bench_plan(quick: bool) -> list[BenchEpisode]:
     return plan
 
 
+def _content(cfg: dict) -> dict:
+    """The configuration fields that decide an episode's content: the defaults filled in for
+    fields an older cache did not record, the rendering process count left out."""
+    full = {**asdict(SimConfig()), **cfg}
+    full.pop("workers", None)
+    return json.loads(json.dumps(full))
+
+
 def ensure_episode(ep: BenchEpisode, root: Path, progress: Progress = silent) -> Path:
     """The episode's folder under ``root``, simulated unless an identical one is cached."""
     out = root / ep.name
     meta = out / "simulation.json"
-    want = json.loads(json.dumps(asdict(ep.cfg)))
+    want = _content(asdict(ep.cfg))
     if meta.exists() and (out / "recording.mcap").exists():
-        if json.loads(meta.read_text()).get("config") == want:
+        if _content(json.loads(meta.read_text()).get("config") or {}) == want:
             return out
     simulate_episode(ep.cfg, out, progress=progress)
     return out
