@@ -284,8 +284,10 @@ class PostgresServer:
         return self
 
     def start(self, timeout_s: float = 30.0) -> "PostgresServer":
+        # fsync off only risks data on a machine crash; synchronous_commit stays on, so a
+        # stop -m immediate (a crashed server) keeps every transaction it acknowledged
         opts = (f"-p {self.port} -c listen_addresses=127.0.0.1 -c unix_socket_directories={self.data_dir} "
-                "-c fsync=off -c synchronous_commit=off -c full_page_writes=off -c max_connections=200")
+                "-c fsync=off -c full_page_writes=off -c max_connections=200")
         self._run("pg_ctl", "-D", str(self.pgdata()), "-l", str(self.data_dir / "postgres.log"), "-o", opts,
                   "-w", "-t", str(int(timeout_s)), "start", timeout_s=timeout_s + 10)
         return self

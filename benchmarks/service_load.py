@@ -38,7 +38,7 @@ def _pct(values: list[float], q: float) -> float:
 
 def service_load(episodes: int = 20, clients: int = 20, workers: int = 2, parts: int = 2,
                  graph: str = "tests.services.graph_for_tests:GRAPH", timeout_s: float = 600.0,
-                 redis_url: str = "redis://127.0.0.1:6379/13") -> dict[str, Any]:
+                 redis_url: str = "redis://127.0.0.1:6379/13", api_processes: int = 1) -> dict[str, Any]:
     import httpx
     import redis
 
@@ -73,7 +73,7 @@ def service_load(episodes: int = 20, clients: int = 20, workers: int = 2, parts:
         env = fleet.env()
         log = open(tmp / "api.log", "wb")
         api = subprocess.Popen([sys.executable, "-m", "megovista_core.cli", "serve", "--port", str(port),
-                                "--log-level", "warning"], cwd=str(REPO_ROOT), env=env, stdout=log,
+                                "--log-level", "warning", "--processes", str(api_processes)], cwd=str(REPO_ROOT), env=env, stdout=log,
                                stderr=subprocess.STDOUT, start_new_session=True)
         base = f"http://127.0.0.1:{port}"
         deadline = time.monotonic() + 60
@@ -171,6 +171,7 @@ def service_load(episodes: int = 20, clients: int = 20, workers: int = 2, parts:
         counts = {s: list(states.values()).count(s) for s in set(states.values())}
         return {
             "episodes": episodes, "committed": len(ids), "clients": clients, "workers": workers,
+            "api_processes": api_processes,
             "plan_graph": graph, "recording_bytes": len(data), "parts": len(chunks),
             "final_states": counts, "all_final": len(ids) == episodes and all(s in FINAL for s in states.values()),
             "upload_wall_s": round(t_uploaded - t_start, 2), "total_wall_s": round(t_done - t_start, 2),
@@ -211,8 +212,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--parts", type=int, default=2)
     p.add_argument("--graph", default="tests.services.graph_for_tests:GRAPH")
     p.add_argument("--timeout-s", type=float, default=600.0)
+    p.add_argument("--api-processes", type=int, default=1, help="megovista serve --processes")
     a = p.parse_args(argv)
-    r = service_load(a.episodes, a.clients, a.workers, a.parts, a.graph, a.timeout_s)
+    r = service_load(a.episodes, a.clients, a.workers, a.parts, a.graph, a.timeout_s,
+                     api_processes=a.api_processes)
     print(json.dumps(r, indent=1))
     return 0 if r["all_final"] and r["server_errors_5xx"] == 0 else 1
 

@@ -82,6 +82,16 @@ def check_bucket(settings: ServiceSettings) -> None:
     logging.getLogger(__name__).warning("created the missing S3 bucket %s", bucket)
 
 
+def api_from_env():
+    """The API app of one ``megovista serve --processes N`` process (its settings from the
+    ``MEGOVISTA_*`` environment the supervisor passed down)."""
+    from services.api import create_app
+    from services.broker import CeleryDispatcher
+    from services.context import build_context
+
+    return create_app(build_context(ServiceSettings.from_env(), CeleryDispatcher.for_settings))
+
+
 def cmd_serve(a: argparse.Namespace) -> int:
     import uvicorn
 
@@ -103,6 +113,15 @@ def cmd_serve(a: argparse.Namespace) -> int:
                       "plan": list(ctx.plan.stages), "publication_rule": ctx.plan.publication_rule,
                       "database": ctx.db.engine.url.render_as_string(hide_password=True),
                       "store": ctx.store.url}), flush=True)
+    processes = max(1, getattr(a, "processes", 1) or 1)
+    if processes > 1 and not a.embedded:
+        # several API processes behind one socket (uvicorn's supervisor): no GIL shared between
+        # the requests of different processes; each builds its context from the environment
+        ctx.close()
+        os.environ.update(settings.to_env())
+        uvicorn.run("services.cli:api_from_env", factory=True, workers=processes, host=a.host, port=a.port,
+                    log_level=a.log_level.lower(), timeout_graceful_shutdown=5)
+        return 0
     try:
         uvicorn.run(create_app(ctx), host=a.host, port=a.port, log_level=a.log_level.lower(),
                     timeout_graceful_shutdown=5)
@@ -167,6 +186,8 @@ def add_service_commands(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--plugin", action="append", metavar="NAME=PATH",
                    help="a plug-in input of the in-process workers: mano_dir=DIR, stereo_onnx=FILE, "
                         "hand_detector_onnx=FILE (repeatable; or MEGOVISTA_PLUGINS)")
+    s.add_argument("--processes", type=int, default=int(os.environ.get("MEGOVISTA_API_PROCESSES", "1")),
+                   help="API processes sharing the port (not with --embedded; default 1)")
     s.add_argument("--log-level", default="info")
     s.set_defaults(func=cmd_serve)
 

@@ -13,6 +13,8 @@ import logging
 import threading
 from pathlib import Path
 
+from sqlalchemy.exc import InterfaceError, OperationalError
+
 from services import db as dbmod
 from services.context import ServiceContext, build_context
 from services.dispatch import LocalQueue
@@ -84,6 +86,8 @@ class Reconciler:
         while not self._stop.wait(self.interval_s):
             try:
                 reconcile(self.ctx)
+            except (OperationalError, InterfaceError) as e:  # the database restarting: one line
+                log.warning("reconciler pass failed: the database did not answer (%s)", type(e.orig).__name__)
             except Exception:
                 log.exception("reconciler pass failed")
 
