@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from megovista_core.mano.optimise.consistency import ConsistencyConfig
+from megovista_core.mano.optimise.robust import RobustConfig
 from megovista_core.params import Params
 
 
@@ -251,6 +253,9 @@ class OptimiseConfig(Params):
     Attributes:
         weights: term weights. scales: residual scales. limits: anatomical limits.
         selection: observation selection. solver: the solver.
+        consistency: the segment step before the solve (observations against their track).
+        robust: IRLS on the reprojection terms after the solve, and the re-solve of what it
+            changes.
     """
 
     weights: TermWeights = field(default_factory=TermWeights)
@@ -258,6 +263,8 @@ class OptimiseConfig(Params):
     limits: AnatomyLimits = field(default_factory=AnatomyLimits)
     selection: SelectionConfig = field(default_factory=SelectionConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
+    consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
+    robust: RobustConfig = field(default_factory=RobustConfig)
 
     def validate(self) -> None:
         """Raise ``InputError`` naming the field on a nonsensical setting."""

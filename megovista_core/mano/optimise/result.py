@@ -79,6 +79,10 @@ class ConvergenceRecord:
         shape_pass: the shape pass' record (None if not run).
         wall_s: seconds for the whole call.
         skipped_tracks: tracks dropped (too short, or no initialisation anywhere in them).
+        segments: inconsistent segments dropped from the solve (``side``, inclusive
+            ``frames``, ``reason``: ``track_jump``/``range_jump`` before it, ``collapsed``
+            after an IRLS round).
+        resolves: the IRLS re-solves, one record each.
     """
 
     method: str
@@ -86,6 +90,8 @@ class ConvergenceRecord:
     shape_pass: SolveRecord | None = None
     wall_s: float = 0.0
     skipped_tracks: int = 0
+    segments: list[dict] = field(default_factory=list)
+    resolves: list[SolveRecord] = field(default_factory=list)
 
     @property
     def converged(self) -> bool:
@@ -101,6 +107,8 @@ class ConvergenceRecord:
         return {"method": self.method, "converged": self.converged, "iterations": self.iterations,
                 "wall_s": round(self.wall_s, 3), "skipped_tracks": self.skipped_tracks,
                 "shape_pass": None if self.shape_pass is None else asdict(self.shape_pass),
+                "segments": list(self.segments),
+                "resolves": [asdict(r) for r in self.resolves],
                 "chunks": [{"index": c.index, "frames": list(c.frames), "owned": list(c.owned),
                             **asdict(c.solve)} for c in self.chunks]}
 

@@ -276,6 +276,18 @@ def _update_observed(sel: HandSelection, cfg: SelectionConfig) -> None:
                     | ((sel.depth_weight > 0) & (sel.pose_weight > 0)))
 
 
+def drop_frames(sel: HandSelection, frames: BoolArray, check: str, cfg: SelectionConfig) -> None:
+    """Remove ``frames`` of one hand from every term (keypoints, range, pose anchor), recorded
+    as failing ``check`` (in place; for the segments found against the rest of the sequence)."""
+    frames = np.asarray(frames, bool)
+    prev = sel.failed.get(check)
+    sel.failed[check] = frames.copy() if prev is None else prev | frames
+    sel.kp_weight[frames] = 0.0
+    sel.depth_weight[frames] = 0.0
+    sel.pose_weight[frames] = 0.0
+    _update_observed(sel, cfg)
+
+
 def select_observations(obs: SequenceObservations, init: dict[str, HandInit],
                         camera: KannalaBrandt, layers: dict[str, HandLayer],
                         cfg: SelectionConfig) -> dict[str, HandSelection]:

@@ -1,7 +1,10 @@
 """``optimise_sequence``: both hands' MANO trajectories over a whole episode, in the metric
 world frame of the head stage (paper, Hand Reconstruction C).
 
-1. Select observations (:mod:`~megovista_core.mano.optimise.selection`).
+1. Select observations (:mod:`~megovista_core.mano.optimise.selection`), then judge each
+   hand's observations against its own track (:mod:`~megovista_core.mano.optimise.consistency`):
+   a segment whose keypoints or wrist range jump away and back is dropped from every term and
+   its frames start from their good neighbours (the initialisation is treated as missing there).
 2. Build *tracks*: a hand's confidently observed frames with a head pose, joined across gaps
    of at most ``max_gap_frames`` (the optimiser fills those); a longer gap or a frame without
    a head pose ends a track; tracks shorter than ``min_track_frames`` are dropped.
@@ -16,7 +19,12 @@ world frame of the head stage (paper, Hand Reconstruction C).
    variables of its Gauss–Newton preconditioner
    (:mod:`~megovista_core.mano.optimise.gn_preconditioner`), which stops on a tolerance in
    tens of iterations.
-6. Express the result in the world and MID frames; record per-frame residuals.
+6. IRLS (:mod:`~megovista_core.mano.optimise.robust`): Geman–McClure weights of every
+   keypoint from the solution; a run of frames whose weights collapse is a segment, dropped
+   like those of step 1 and re-started from the solution at its good neighbours; the windows
+   around what changed (segments, down-weighted keypoints) are re-solved with their edges held.
+   A clean sequence changes nothing and costs one residual evaluation.
+7. Express the result in the world and MID frames; record per-frame residuals.
 
 Everything runs with ``SolverConfig.threads`` torch and BLAS threads (one by default): an
 evaluation is thousands of small tensor operations, and on a shared two-core machine a second
@@ -26,6 +34,7 @@ thread only adds synchronisation (measured: 0.7 s against 0.075 s per L-BFGS ite
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -40,6 +49,7 @@ from megovista_core.geometry.so3 import so3_exp, so3_log
 from megovista_core.labels.trajectory import PoseTrajectory
 from megovista_core.mano.layer import HandLayer
 from megovista_core.mano.optimise.config import OptimiseConfig
+from megovista_core.mano.optimise.consistency import inconsistent_frames
 from megovista_core.mano.optimise.objective import (
     NUM_VARS,
     SIDES,
@@ -54,7 +64,13 @@ from megovista_core.mano.optimise.result import (
     HandSequence,
     SequenceResult,
 )
-from megovista_core.mano.optimise.selection import HandSelection, select_observations
+from megovista_core.mano.optimise.robust import (
+    collapsed_segments,
+    frame_weights,
+    keypoint_weights,
+    runs,
+)
+from megovista_core.mano.optimise.selection import HandSelection, drop_frames, select_observations
 from megovista_core.mano.optimise.shape_pass import rest_joints, shape_frames, shape_pass
 from megovista_core.mano.optimise.solver import solve
 from megovista_core.progress import Progress, silent
@@ -368,6 +384,7 @@ def _optimise(obs: SequenceObservations, init: dict[str, HandInit], world_from_r
     has_head, R, t = _head_poses(obs, world_from_rig)
     sel = select_observations(obs, init, calibration.mid.model, np_layers, cs)
     record = ConvergenceRecord(sc.method)
+    init = _drop_inconsistent(obs, sel, init, config, record)
     betas = np.stack([init[s].episode_betas for s in SIDES])
     betas_init = betas.copy()
     hands: list[_Hand] = []
@@ -433,12 +450,143 @@ def _optimise(obs: SequenceObservations, init: dict[str, HandInit], world_from_r
         prev, prev_stop = cur, b
         progress(0.05 + 0.9 * (k + 1) / len(windows), f"chunk {k + 1}/{len(windows)}")
 
+    rb = config.robust
+    for _ in range(rb.rounds if rb.enabled else 0):
+        if not _irls_round(obs, hands, X, betas, R, t, has_head, np_layers, solve_layers, init,
+                           betas_init, calibration, config, dt, dtype, record):
+            break
     result = _assemble(obs, hands, X, betas, R, t, has_head, np_layers, solve_layers, init,
                        betas_init, calibration, config, dt, dtype)
     record.wall_s = time.perf_counter() - t_start
     result.convergence = record
     progress(1.0, "done")
     return result
+
+
+def _drop_inconsistent(obs: SequenceObservations, sel: dict[str, HandSelection],
+                       init: dict[str, HandInit], config: OptimiseConfig,
+                       record: ConvergenceRecord) -> dict[str, HandInit]:
+    """The segment step before the solve: each hand's track-jump and range-jump segments leave
+    every term (``sel`` in place); the returned initialisations are invalid there, so the warm
+    start interpolates across them from the good neighbours."""
+    out = dict(init)
+    for side in SIDES:
+        o = obs.hands[side]
+        rng = np.where(o.present, o.wrist_range_m, np.nan)
+        flags = inconsistent_frames(o.keypoints, o.present, rng, obs.timestamps_ns, config.consistency)
+        drop = np.zeros(len(o), bool)
+        for reason, f in flags.items():
+            f = f & o.present
+            if not f.any():
+                continue
+            drop_frames(sel[side], f, reason, config.selection)
+            drop |= f
+            record.segments += [{"side": side, "frames": [a, b], "reason": reason} for a, b in runs(f)]
+        if drop.any():
+            out[side] = dataclasses.replace(init[side], valid=init[side].valid & ~drop)
+    return out
+
+
+def _fill_from_neighbours(x: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """One track's slot values (n, 51) with the rows not ``ok`` interpolated between the nearest
+    ``ok`` rows (orientation on SO(3), the rest linearly; held at the ends)."""
+    have = np.nonzero(ok)[0]
+    miss = np.nonzero(~ok)[0]
+    out = x.copy()
+    if len(have) == 0 or len(miss) == 0:
+        return out
+    if len(have) == 1:
+        out[miss] = x[have[0]]
+        return out
+    j = np.clip(np.searchsorted(have, miss), 1, len(have) - 1)
+    for i, f in enumerate(miss):
+        f0, f1 = have[j[i] - 1], have[j[i]]
+        a = float(np.clip((f - f0) / (f1 - f0), 0.0, 1.0))
+        R0, R1 = so3_exp(x[f0, 0:3]), so3_exp(x[f1, 0:3])
+        out[f, 0:3] = so3_log(R0 @ so3_exp(a * so3_log(R0.T @ R1)))
+        out[f, 3:] = (1 - a) * x[f0, 3:] + a * x[f1, 3:]
+    return out
+
+
+def _irls_round(obs: SequenceObservations, hands: list[_Hand], X: list[np.ndarray], betas: np.ndarray,
+                R: np.ndarray, t: np.ndarray, has_head: np.ndarray, np_layers: dict[str, HandLayer],
+                solve_layers: list[HandLayer], init: dict[str, HandInit], betas_init: np.ndarray,
+                calibration: RigCalibration, config: OptimiseConfig, dt: float, dtype: torch.dtype,
+                record: ConvergenceRecord) -> bool:
+    """One IRLS round on the solution ``X`` (in place): robust keypoint weights, collapsed
+    segments dropped and re-started from their neighbours, the windows around every change
+    re-solved with their edges held. Returns whether anything changed."""
+    rb, cs = config.robust, config.selection
+    T = len(obs)
+    model = calibration.mid.model
+    windows: list[np.ndarray] = []
+    for s, h in enumerate(hands):
+        side = SIDES[s]
+        f = np.nonzero((h.track >= 0) & np.isfinite(X[s]).all(1) & (h.sel.kp_weight.sum(1) > 0))[0]
+        changed = np.zeros(T, bool)
+        seg = np.zeros(T, bool)
+        if len(f):
+            x = X[s][f]
+            jw = np_layers[side].joints_numpy(x[:, 0:3], x[:, 3:48], betas[s], x[:, 48:51])
+            jm = np.einsum("tji,tkj->tki", R[f], jw - t[f][:, None])
+            uv, _ = model.project(jm)
+            w = keypoint_weights(uv, np.nan_to_num(obs.hands[side].keypoints[f]), h.sel.kp_weight[f],
+                                 h.sel.box_scale[f], config.scales.reproj, rb)
+            collapsed = np.zeros(T, bool)
+            collapsed[f] = frame_weights(w, h.sel.kp_weight[f]) < rb.collapse_weight
+            segs = collapsed_segments(collapsed, rb)
+            for a, b in segs:
+                seg[a:b + 1] = True
+            record.segments += [{"side": side, "frames": [a, b], "reason": "collapsed"} for a, b in segs]
+            down = np.zeros(T, bool)
+            down[f] = (w < 1.0).any(1)
+            down &= ~seg
+            h.sel.kp_weight[down] *= w[down[f]]
+            if seg.any():
+                drop_frames(h.sel, seg, "collapsed", cs)
+            changed = seg | down
+        if not changed.any():
+            windows.append(np.zeros(T, bool))
+            continue
+        # Tracks may split where a segment is longer than a fillable gap.
+        old = h.track.copy()
+        h.track, _ = _tracks(h.sel.observed, has_head, cs.max_gap_frames, cs.min_track_frames)
+        lost = (old >= 0) & (h.track < 0)
+        X[s][lost] = np.nan
+        # Fresh start of the dropped frames from the solution at their good neighbours.
+        for k in range(int(h.track.max()) + 1 if (h.track >= 0).any() else 0):
+            tf = np.nonzero(h.track == k)[0]
+            ok = ~seg[tf] & np.isfinite(X[s][tf]).all(1)
+            X[s][tf] = _fill_from_neighbours(np.nan_to_num(X[s][tf]), ok)
+        m = rb.margin_frames
+        win = np.zeros(T, bool)
+        for i in np.nonzero(changed)[0]:
+            win[max(0, i - m):i + m + 1] = True
+        windows.append(win & (h.track >= 0))
+    if not any(w.any() for w in windows):
+        return False
+    frames, x0s, frees = [], [], []
+    for s, (h, win) in enumerate(zip(hands, windows)):
+        f = np.nonzero(win)[0]
+        free = np.ones(len(f), bool)
+        for a, b in runs(win):
+            # hold two frames at each edge that continues the track outside the window
+            if a > 0 and h.track[a - 1] == h.track[a]:
+                free[(f >= a) & (f < a + 2)] = False
+            if b < T - 1 and h.track[b + 1] == h.track[b]:
+                free[(f > b - 2) & (f <= b)] = False
+        frames.append(f)
+        x0s.append(X[s][f])
+        frees.append(free)
+    prob = _problem(hands, frames, x0s, frees, obs, init, R, t, betas, betas_init, calibration, dt, dtype)
+    x, _, rec = solve(SequenceObjective(prob, solve_layers, config), config.solver)
+    record.resolves.append(rec)
+    xs = x.detach().cpu().numpy().astype(np.float64)
+    off = 0
+    for s, f in enumerate(frames):
+        X[s][f] = xs[off:off + len(f)]
+        off += len(f)
+    return True
 
 
 def _assemble(obs: SequenceObservations, hands: list[_Hand], X: list[np.ndarray], betas: np.ndarray,
