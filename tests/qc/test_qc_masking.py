@@ -1,6 +1,7 @@
 """Issue 14's done-when: a planted detector failure ends masked or failed, never published as a
-wrong label; a clean short episode publishes with nothing masked. (The "never wrong" half is
-not reached yet on the planted episode: see the xfail below.)
+wrong label; a clean short episode publishes with nothing masked. A failure may also end held
+back before QC: the mano stage's segment step drops observations that jump away and back (the
+swap, the offset) from the solve, so those frames are never labelled (``mano.json`` lists them).
 
 One 4 s, 30 fps, 256² episode with a bystander, simulated twice from one seed: clean, and with
 the five failure kinds of :mod:`megovista_core.sim.planted` planted in its detections (the
@@ -14,6 +15,7 @@ frame), whatever the verdict, so what a reviewer's override would publish is rig
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +36,7 @@ PLANTS = ("frozen:right:0.8:0.6", "swap:left:1.0:0.5", "missed:right:1.8:0.6",
 PLAN = local_plan()
 SHORT_EPISODE = {"gates": {"max_seed_sigma": 0.01}}
 MAX_WRIST_ERROR_MM = 30.0
+RUNS: dict[str, dict] = {}  # name -> the stage runs of _process
 
 
 @pytest.fixture(scope="module")
@@ -63,6 +66,7 @@ def _process(root: Path, episode: Path, name: str, qc: dict | None = None) -> Pa
     runs = run_local(episode / "recording.mcap", root / "work", PLAN,
                      {"qc": {**SHORT_EPISODE, **(qc or {})}}, {"detections": episode / "detections.jsonl"})
     publish_labels(PLAN, runs, labels)
+    RUNS[name] = runs
     return labels
 
 
@@ -109,20 +113,25 @@ def test_planted_failures_are_masked_and_the_episode_fails(planted: Path, plante
     for m in qc.masked:
         assert {"hand", "first_timestamp_ns", "last_timestamp_ns", "gate", "value"} <= set(m), m
         masked[m["hand"]][m["frames"][0]:m["frames"][1] + 1] = True
+    summary = json.loads((RUNS["planted"]["mano"].folder / "mano.json").read_text())
+    held = {s: np.zeros(len(p), bool) for s, p in present.items()}
+    for seg in summary["convergence"]["segments"]:
+        held[seg["side"]][seg["frames"][0]:seg["frames"][1] + 1] = True
     for f in read_planted(planted / "reference"):
         frames = slice(f["first_frame"], f["last_frame"] + 1)
         # bystander: ownership already refuses the jumped track; missed: nothing to publish
         assert not present[f["hand"]][frames].any(), f
         if f["kind"] in ("frozen", "swap", "offset"):
-            assert masked[f["hand"]][frames].all(), f
+            assert (masked[f["hand"]] | held[f["hand"]])[frames].all(), f
+        if f["kind"] in ("swap", "offset"):  # jumps away and back: the segment step's
+            assert held[f["hand"]][frames].all(), f
     # this much masking of a 4 s episode is far over the default share: the verdict fails
     assert qc.verdict == "fail" and qc.failed == ["masked_share"], qc.failed
 
 
-@pytest.mark.xfail(strict=True, reason="issue 14 item 1: the swapped segment's observations still "
-                   "drag the left hand's earlier frames (shared shape, no wrist depth there) 31-43 mm "
-                   "off; masking cannot see it, a re-solve without the masked observations would")
 def test_no_published_frame_of_the_planted_episode_is_wrong(planted: Path, planted_labels: Path) -> None:
+    # Before the mano stage's segment step the offset segment (its range measured off the hand)
+    # inflated the left hand's one shape and published its frames 0-29 31-43 mm off.
     for side, (present, err) in wrist_errors_mm(planted_labels, planted).items():
         bad = np.nonzero(present & (err > MAX_WRIST_ERROR_MM))[0]
         assert len(bad) == 0, (side, bad.tolist(), err[bad].round(1).tolist())
@@ -135,6 +144,7 @@ def test_masked_share_under_its_limit_publishes_the_rest(root: Path, planted: Pa
     assert qc.verdict == "pass", qc.failed
     mano = np.load(labels / "hands_mano.npz")
     mid, world = read_hands_csv(labels / "hands_mid.csv"), read_hands_csv(labels / "hands_world.csv")
+    masked_any = False
     for side, (present, _) in wrist_errors_mm(labels, planted).items():
         assert np.array_equal(mano[f"{side}_present"], present), side
         assert np.array_equal(world[side].present, present), side
@@ -143,5 +153,7 @@ def test_masked_share_under_its_limit_publishes_the_rest(root: Path, planted: Pa
         for m in qc.masked:
             if m["hand"] == side:
                 held[m["frames"][0]:m["frames"][1] + 1] = True
-        assert held.any() and not present[held].any(), side
+        masked_any |= bool(held.any())
+        assert not present[held].any(), side
         assert (mid[side].confidence[held] == 0).all(), side
+    assert masked_any
