@@ -3,7 +3,10 @@
 Per capture day the calibration capture goes through the head stage and hand-eye
 calibration; every scored episode goes through every available stage (replay detections,
 DESIGN 4.6) and ``megovista eval`` with its day's ``cluster_from_rig``; the monocular
-baseline reconstructs the same keyframes from MID alone. Tables are printed side by side
+baseline reconstructs the same keyframes from MID alone. One more episode, like the scored
+ones but with every kind of detector failure planted in its detections, goes through the
+pipeline for the yield table only (:mod:`benchmarks.yield_table`; it stays out of the head and
+hand tables, whose rows are clean episodes). Tables are printed side by side
 with the paper's and written to ``OUT/bench.md`` and ``OUT/bench.json``.
 """
 
@@ -18,6 +21,7 @@ import numpy as np
 from benchmarks.episodes import bench_plan, ensure_episode
 from benchmarks.hands_table import average_rows, format_hand_table, hand_rows_for_episode
 from benchmarks.head_table import baseline_scores, format_head_table, session_rows
+from benchmarks.yield_table import format_yield_table, planted_episode, yield_rows
 from megovista_core.eval.handeye import handeye_from_folders
 from megovista_core.eval.protocol import evaluate_episode, read_cluster_from_rig
 from megovista_core.geometry.so3 import so3_log
@@ -39,9 +43,13 @@ def run_bench(out: Path, quick: bool = False, with_baseline: bool = True, with_d
     t_start = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     plan = bench_plan(quick)
+    scored = [ep for ep in plan if not ep.calibration]
+    if scored:
+        plan.append(planted_episode(scored[0].cfg, day=scored[0].day))
     X: dict[int, object] = {}  # the day's cluster_from_rig from its calibration capture
     handeye: dict[int, dict] = {}
     results = []
+    yields = []
     for ep in plan:
         folder = ensure_episode(ep, out / "episodes", progress=progress_printer(f"sim {ep.name}"))
         labels = out / "labels" / ep.name
@@ -58,6 +66,10 @@ def run_bench(out: Path, quick: bool = False, with_baseline: bool = True, with_d
                                "error_vs_truth_mm": float(1000 * np.linalg.norm(err.t))}
             continue
         manifests, folders = _process(folder / "recording.mcap", labels, None, folder / "detections.jsonl")
+        if "qc" in manifests:
+            yields.append(yield_rows(ep.name, folder, labels))
+        if ep.cfg.plants:
+            continue
         report = evaluate_episode(labels, folder / "reference", labels.parent / f"calib-d{ep.day}" / "cluster_from_rig.json",
                                   folder / "recording.mcap")
         row = {"name": ep.name, "day": ep.day, "eval": report,
@@ -83,6 +95,9 @@ def run_bench(out: Path, quick: bool = False, with_baseline: bool = True, with_d
     if hand_eps:
         tables["hands"] = average_rows(hand_eps)
         text += [format_hand_table(tables["hands"]), ""]
+    if yields:
+        tables["yield"] = yields
+        text += [format_yield_table(yields), ""]
     if with_depth:
         from benchmarks.depth import depth_bench, format_depth_table
 
