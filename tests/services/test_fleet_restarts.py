@@ -12,6 +12,7 @@ Long variants: ``MEGOVISTA_FAULT_REDIS_OUTAGE_S``, ``MEGOVISTA_FAULT_PG_OUTAGE_S
 from __future__ import annotations
 
 import os
+import signal
 import time
 import uuid
 from pathlib import Path
@@ -209,3 +210,21 @@ def test_the_broker_marker_tells_a_lost_broker_from_a_new_one() -> None:
         assert a.broker_lost()[1] and b.broker_lost() is None
     finally:
         server.close()
+    # a broker with persistence keeps the marker (and its queues) across a restart: only a
+    # process that could not reach it meanwhile (its sends may have been refused) says so
+    kept = dv.RedisServer(dv.free_port(), server.data_dir, persist=True)
+    kept.data_dir.mkdir(parents=True, exist_ok=True)
+    kept.start()
+    try:
+        st = ServiceSettings(broker_url=kept.url, redis_key_prefix="m:", graph=GRAPH_PATH)
+        a, b = CeleryDispatcher.for_settings(st, plan), CeleryDispatcher.for_settings(st, plan)
+        a.broker_lost(), b.broker_lost()
+        kept.stop(signal.SIGTERM)
+        with pytest.raises(Exception):
+            a.broker_lost()
+        kept.start()
+        reason, certain = a.broker_lost()
+        assert certain and "unreachable" in reason, reason
+        assert b.broker_lost() is None and a.broker_lost() is None
+    finally:
+        kept.close()
