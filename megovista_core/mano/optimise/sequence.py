@@ -472,7 +472,8 @@ def _drop_inconsistent(obs: SequenceObservations, sel: dict[str, HandSelection],
     out = dict(init)
     for side in SIDES:
         o = obs.hands[side]
-        rng = np.where(o.present, o.wrist_range_m, np.nan)
+        # only the ranges the selection accepts: low-confidence ranges jump by themselves
+        rng = np.where(o.present & (sel[side].depth_weight > 0), o.wrist_range_m, np.nan)
         flags = inconsistent_frames(o.keypoints, o.present, rng, obs.timestamps_ns, config.consistency)
         drop = np.zeros(len(o), bool)
         for reason, f in flags.items():
