@@ -249,7 +249,16 @@ def start_redis(port: int | None = None, persist: bool = False) -> RedisServer:
     return server.start()
 
 
-PG_BIN = Path(os.environ.get("MEGOVISTA_PG_BIN", "/usr/lib/postgresql/15/bin"))
+def _pg_bin() -> Path:
+    """``MEGOVISTA_PG_BIN``, else the newest Debian ``/usr/lib/postgresql/<version>/bin``."""
+    if os.environ.get("MEGOVISTA_PG_BIN"):
+        return Path(os.environ["MEGOVISTA_PG_BIN"])
+    found = sorted(Path("/usr/lib/postgresql").glob("*/bin/initdb"),
+                   key=lambda p: int(p.parent.parent.name) if p.parent.parent.name.isdigit() else 0)
+    return found[-1].parent if found else Path("/usr/lib/postgresql/15/bin")
+
+
+PG_BIN = _pg_bin()
 
 
 @dataclass

@@ -27,6 +27,7 @@ from services.auth import create_api_key
 from services.broker import CeleryDispatcher
 from services.context import build_context
 from services.db import upgrade
+from tests.services.conftest import _missing
 from tests.services.test_fleet_faults import DONE, _events, _settings
 from tests.services.helpers import episode, upload, wait_for, wait_state
 
@@ -53,14 +54,14 @@ def _private_redis() -> dv.RedisServer:
     try:
         return dv.start_redis()
     except (FileNotFoundError, RuntimeError) as e:
-        pytest.skip(f"no private redis-server: {e}")
+        _missing(f"a private redis-server ({e})")
 
 
 def _private_postgres() -> dv.PostgresServer:
     try:
         return dv.start_postgres()
     except (FileNotFoundError, RuntimeError, OSError, KeyError) as e:
-        pytest.skip(f"no private PostgreSQL cluster: {e}")
+        _missing(f"a private PostgreSQL cluster ({e})")
 
 
 def test_broker_restart_losing_every_message_is_healed_and_the_episode_publishes_once(
