@@ -14,6 +14,7 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -75,7 +76,10 @@ def build_artifacts(sim_dir: Path, out: Path) -> dict[str, Path]:
         kp = np.where((observed & ok.all(axis=1))[:, None, None], uv, np.nan).astype(np.float32)
         arrays.update({f"{side}_observed": observed, f"{side}_residual": residual, f"{side}_keypoints": kp})
     np.savez(mano / "qc_inputs.npz", **arrays)
-    params = QcStageParams(gates=QcParams(frozen_window_s=0.25))
+    shutil.copyfile(Path(sim_dir) / "truth" / "hands_mano.npz", mano / "hands_mano.npz")  # the label format
+    # the gates fail rather than mask here: the review pages show failing gates (masked
+    # segments are seeded separately, see seed_episode)
+    params = QcStageParams(gates=QcParams(frozen_window_s=0.25, mask_hand_gates=False))
     run_qc(params, StageInputs(recording, {"head": head, "mano": mano}), qc, lambda f, m="": None)
     return {"head": head, "mano": mano, "qc": qc}
 
