@@ -52,8 +52,14 @@ class SiftExtractor:
 
     def __init__(self, params: FeatureParams) -> None:
         self.params = params
+        # enable_precise_upscale: OpenCV's default upscaling of the first octave maps pixel x to
+        # 2x + 0.5, so every keypoint comes out 0.25 px right and down of the blob (measured on a
+        # Gaussian blob: +0.255, +0.242 px; precise: +0.002, +0.001). A constant image offset is a
+        # principal-point error in every camera; on a toed-out fisheye rig it shortened
+        # two-view stereo depths by 1.2 % and the head's map by 0.1–0.3 % (issue 18).
         self._sift = cv2.SIFT_create(nfeatures=params.max_features,
-                                     contrastThreshold=params.contrast_threshold)
+                                     contrastThreshold=params.contrast_threshold,
+                                     enable_precise_upscale=True)
 
     def extract(self, gray: NDArray, mask: NDArray, model: KannalaBrandt) -> ImageFeatures:
         kps, desc = self._sift.detectAndCompute(gray, mask)
