@@ -47,7 +47,7 @@ def short_plan(seconds: float = 12.0, size: int = 800, episodes: int = 6,
     plan = [BenchEpisode(f"calib-d{d}", d, True,
                          replace(base, seed=900 + d, day=d, seconds=calib_seconds,
                                  calibration_capture=True, bystanders=0)) for d in (0, 1)]
-    days = (0, 0, 1, 0, 1, 1)
+    days = (0, 0, 1, 1, 0, 1)
     for i in range(episodes):
         seed, day = 201 + i, days[i % len(days)]
         plan.append(BenchEpisode(f"ep{seed}-d{day}", day, False, replace(base, seed=seed, day=day)))
