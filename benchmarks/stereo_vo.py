@@ -21,7 +21,6 @@ from numpy.typing import NDArray
 from megovista_core.camera.rig import RigCalibration
 from megovista_core.geometry.se3 import Rigid3
 from megovista_core.geometry.triangulation import triangulate
-from megovista_core.head.seed import choose_pair
 from megovista_core.labels.trajectory import PoseTrajectory
 from megovista_core.recording.reader import Recording
 
@@ -118,7 +117,9 @@ def stereo_vo(recording: Path, options: StereoVoOptions | None = None
         cams = [c for c in ("mid", "left", "right") if c in rec.camera_names]
         if len(cams) < 2:
             return None, {"error": "needs two cameras"}
-        ref, other = choose_pair(cams)
+        # MID and its nearest side camera overlap most (a toed-out LEFT–RIGHT pair sees little
+        # in common); a two-camera import is MID with its one partner
+        ref, other = "mid", next(c for c in ("left", "right") if c in cams)
         st = _Stereo(calib, ref, other, o)
         rig_from_ref = calib[ref].cam_from_rig.inverse()
         ts = rec.frame_timestamps_ns
