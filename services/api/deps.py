@@ -5,9 +5,8 @@ from __future__ import annotations
 from typing import Annotated, Callable
 
 from fastapi import Depends, HTTPException, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
-
-from starlette.concurrency import run_in_threadpool
 
 from services.auth import Principal, authenticate, recently_verified
 from services.limits import retry_after_header
