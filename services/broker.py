@@ -14,6 +14,9 @@ webhooks, so each fleet scales on its own queue's depth.
 
 from __future__ import annotations
 
+import time
+import uuid
+
 from celery import Celery
 from kombu import Queue
 
@@ -110,9 +113,6 @@ class CeleryDispatcher:
         ran (not certain). A broker this process could not reach on an earlier call may have
         refused sends meanwhile (certain).
         """
-        import time
-        import uuid
-
         key = self.settings.redis_key_prefix + BROKER_MARKER
         try:
             r = self._client()

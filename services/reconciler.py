@@ -134,8 +134,8 @@ def reconcile(ctx: ServiceContext, now: dt.datetime | None = None, startup: bool
                 rep.lost.append(f"{run.episode_id}/{run.stage}")
                 if broker_lost is not None:
                     resent.setdefault(run.episode_id, []).append(run.stage)
-        for episode_id, stages in resent.items():
-            if loss and loss[1]:
+        if loss and loss[1]:  # a certain loss is recorded on each episode it touched
+            for episode_id, stages in resent.items():
                 orchestrator.record_event(s, mine(episode_id), "broker:resent",
                                           detail={"reason": broker_lost, "resent": sorted(stages)})
         if broker_lost is not None:
