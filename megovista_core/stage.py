@@ -12,7 +12,10 @@ queues, object stores or databases.
 (:mod:`megovista_core.pipeline`) and by every service worker: it writes into a temporary sibling
 of ``{root}/{stage}/{input_hash}/``, checks the declared outputs, writes ``manifest.json`` last
 and renames the folder into place, so a crash never leaves a folder that looks finished and a
-folder with a manifest is reused.
+folder with a manifest is reused. The manifest records the run's profile: when it started and
+finished (UTC), its wall time, the CPU time of the process (user + system, every thread), the
+images it decoded and the CPU time their decoding took
+(:data:`~megovista_core.recording.reader.DECODES`), and the peak resident memory.
 """
 
 from __future__ import annotations
@@ -21,10 +24,12 @@ import hashlib
 import importlib
 import json
 import os
+import resource
 import shutil
 import threading
 import time
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any, Callable, Literal, Mapping
@@ -214,9 +219,30 @@ class StageRun:
     manifest: dict
 
 
+def process_cpu_s() -> float:
+    """CPU seconds (user + system) this process has used so far, all its threads."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def utc_now() -> str:
+    """The current time, ISO 8601 in UTC with microseconds (the manifests' timestamps)."""
+    return datetime.now(timezone.utc).isoformat(timespec="microseconds")
+
+
 def run_stage(spec: StageSpec, params: Params, inputs: StageInputs, folder: Path, key: str,
-              progress: Progress = silent) -> StageRun:
+              progress: Progress = silent, *, cpus: int | None = None) -> StageRun:
     """Run one stage into ``folder`` unless its manifest already exists there.
+
+    Args:
+        spec, params, inputs: the stage, its parameters and what it reads.
+        folder: its artifact folder ``{root}/{stage}/{input_hash}``.
+        key: its input hash.
+        progress: its progress callback.
+        cpus: the CPU share the caller gave the run (recorded in the manifest; ``None``: not
+            limited by the caller). The CPU and decode times are the process's, so they are the
+            stage's own only when no other stage runs in the same process at the same time
+            (the local runner runs concurrent stages in processes of their own).
 
     Raises:
         whatever the stage raises (nothing is left behind); ``RuntimeError`` when the stage did
@@ -231,7 +257,12 @@ def run_stage(spec: StageSpec, params: Params, inputs: StageInputs, folder: Path
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
+    from megovista_core.recording.reader import DECODES  # the reader imports OpenCV
+
+    started = utc_now()
     t0 = time.perf_counter()
+    cpu0 = process_cpu_s()
+    images0, decode0 = DECODES.snapshot()
     with PeakMemory() as mem:
         try:
             result = spec.run(params, inputs, tmp, progress)
@@ -242,10 +273,14 @@ def run_stage(spec: StageSpec, params: Params, inputs: StageInputs, folder: Path
             shutil.rmtree(tmp, ignore_errors=True)
             raise
     wall = time.perf_counter() - t0
+    cpu = process_cpu_s() - cpu0
+    images1, decode1 = DECODES.snapshot()
     manifest = {"stage": spec.name, "input_hash": key, "version": __version__,
                 "params": to_plain(params), "deps": {k: str(v) for k, v in inputs.deps.items()},
                 "inputs": {k: str(v) for k, v in inputs.user.items()},
-                "input_sha256": inputs.hashes, "wall_time_s": round(wall, 3),
+                "input_sha256": inputs.hashes, "started_at": started, "finished_at": utc_now(),
+                "wall_time_s": round(wall, 3), "cpu_time_s": round(cpu, 3), "cpus": cpus,
+                "decode": {"images": images1 - images0, "cpu_s": round(decode1 - decode0, 3)},
                 "peak_rss_bytes": mem.peak_bytes, "files": result.files, "summary": to_plain(result.summary)}
     (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     if folder.exists():

@@ -12,10 +12,9 @@ from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 
 import cv2
-import numpy as np
 from numpy.typing import NDArray
 
-from megovista_core.recording.reader import Recording
+from megovista_core.recording.reader import Recording, decode_image
 
 
 class GrayFrames:
@@ -63,8 +62,7 @@ class GrayFrames:
                 return hit
         enc = self._encoded(index)
         need = [c for c in cams if hit is None or c not in hit]
-        imgs = list(self.pool.map(lambda c: cv2.imdecode(np.frombuffer(enc[c], np.uint8), cv2.IMREAD_GRAYSCALE),
-                                  need))
+        imgs = list(self.pool.map(lambda c: decode_image(enc[c], cv2.IMREAD_GRAYSCALE), need))
         out = dict(hit or {})
         out.update(zip(need, imgs))
         with self._lock:

@@ -7,6 +7,10 @@ topics equal to the calibration's cameras — and raises
 data is read only when asked for: frames stream in log-time order, grouped by ``sequence`` in a
 small bounded buffer; a single frame is fetched by seeking to its ``log_time`` through the chunk
 index. Full per-message checks are :func:`~megovista_core.recording.validate.validate_recording`'s.
+
+Every image decode of the package goes through :func:`decode_image`, which counts the images
+and the CPU time their decoding took in :data:`DECODES` (per process, every thread): what
+:func:`~megovista_core.stage.run_stage` records as a stage's decode time.
 """
 
 from __future__ import annotations
@@ -15,6 +19,8 @@ import functools
 import io
 import json
 import struct
+import threading
+import time
 import types
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -42,6 +48,38 @@ _MAGIC = b"\x89MCAP0\r\n"
 _READ_ERRORS = (McapError, ZstdError, struct.error, ValueError, RuntimeError, EOFError,
                 UnicodeDecodeError, KeyError, StopIteration)
 _MAX_PENDING_FRAMES = 8
+
+
+class DecodeCounter:
+    """Images decoded in this process and the CPU seconds their decoding took (thread CPU
+    time, summed over the threads that decoded); safe to update from several threads."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._images = 0
+        self._cpu_s = 0.0
+
+    def add(self, images: int, cpu_s: float) -> None:
+        with self._lock:
+            self._images += images
+            self._cpu_s += cpu_s
+
+    def snapshot(self) -> tuple[int, float]:
+        """``(images, cpu_s)`` so far; a stage's share is the difference of two snapshots."""
+        with self._lock:
+            return self._images, self._cpu_s
+
+
+DECODES = DecodeCounter()
+
+
+def decode_image(data: bytes, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray | None:
+    """``cv2.imdecode`` of encoded image bytes (``None`` when they do not decode), counted in
+    :data:`DECODES`."""
+    t0 = time.thread_time()
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    DECODES.add(1, time.thread_time() - t0)
+    return img
 
 
 @dataclass(frozen=True)
@@ -106,8 +144,7 @@ class RigFrame:
         """
         img = self._decoded.get(name)
         if img is None:
-            data = self._encoded[name]
-            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+            img = decode_image(self._encoded[name])
             if img is None:
                 topic = S.CAMERA_TOPICS[name]
                 raise InputError(f"image {self.sequence} on {topic} does not decode",

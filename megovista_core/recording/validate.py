@@ -23,13 +23,12 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 from mcap.records import Message
 
 from megovista_core.errors import InputError
 from megovista_core.recording import schema as S
-from megovista_core.recording.reader import Recording
+from megovista_core.recording.reader import Recording, decode_image
 
 SAMPLE_FRAMES = 50
 DECODE_MODES = ("all", "sample")
@@ -255,7 +254,7 @@ class _MessageChecker:
 
 def _decode_check(topic: str, sequence: int, data: bytes, size: tuple[int, int]) -> None:
     """Decode one image (in a worker thread) and check it against the calibration's size."""
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    img = decode_image(data)
     if img is None:
         raise InputError(f"image {sequence} on {topic} does not decode", topic=topic,
                          field="data", rule="image data must decode as its format")
