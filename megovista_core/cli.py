@@ -235,6 +235,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seconds", type=float, default=4.0)
     d.add_argument("--size", type=_size, default=(400, 400))
     d.set_defaults(func=cmd_demo)
+    from megovista_core.detect.run import add_detect_command
+    add_detect_command(sub)
     for ep in entry_points(group=COMMAND_ENTRY_POINTS):
         try:
             ep.load()(sub)

@@ -8,6 +8,11 @@ Reads the recording (and, for the ``replay`` backend, the user's detections file
 one wearer-left and one wearer-right per frame; hands the tracker interpolated across a
 short gap carry ``"filled": true``. ``auto`` picks ``replay`` when the user gave detections,
 else ``mediapipe``.
+
+:func:`detect_frames` takes any ``(timestamp_ns, index, image)`` frames and their camera, and
+:func:`track_frames` does the rest: the stage feeds them a recording's MID frames
+(:func:`recording_frames`), ``megovista detect`` (:mod:`~megovista_core.detect.run`) a
+recording's or a plain video's — one code path.
 """
 
 from __future__ import annotations
@@ -15,13 +20,25 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Iterable, Iterator, Union
 
+import numpy as np
+from numpy.typing import NDArray
+
+from megovista_core.camera.kannala_brandt import KannalaBrandt
+from megovista_core.camera.pinhole import Pinhole
 from megovista_core.detect.backends import BackendParams, make_backend, resolve_backend
 from megovista_core.detect.detections import TRACKS_FILE, FrameDetections, read_detections, write_frames
 from megovista_core.detect.frontend import FrontendParams, track_and_assign
+from megovista_core.detect.track_finalize import TrackResult
 from megovista_core.params import Params
 from megovista_core.progress import Progress
 from megovista_core.stage import StageInputs, StageResult, StageSpec, UserInput, register
+
+if TYPE_CHECKING:
+    from megovista_core.recording.reader import Recording
+
+Camera = Union[KannalaBrandt, Pinhole]
 
 
 def check_detections(path: Path, recording: Path) -> None:
@@ -56,55 +73,75 @@ class DetectParams(Params):
     frontend: FrontendParams = field(default_factory=FrontendParams)
 
 
-def detect_frames(recording_path: Path, params: DetectParams, user: dict[str, Path],
-                  progress: Progress) -> tuple[list[FrameDetections], dict]:
-    """Run the backend over every MID frame.
+Frame = tuple[int, int, "NDArray[np.uint8] | None"]
+"""One frame for :func:`detect_frames`: ``(timestamp_ns, index, image)``; the image is None
+where the backend needs none (replay)."""
+
+
+def needs_images(params: DetectParams, user: dict[str, Path]) -> bool:
+    """Whether the chosen backend reads images (every backend but ``replay`` does)."""
+    return resolve_backend(params.backend, user) != "replay"
+
+
+def recording_frames(rec: Recording, images: bool = True, stop: int | None = None) -> Iterator[Frame]:
+    """A recording's MID frames in order (``images=False``: timestamps only, nothing decoded)."""
+    if images:
+        for fr in rec.iter_frames(stop=stop, cameras=["mid"]):
+            yield fr.timestamp_ns, fr.sequence, fr.image("mid")
+    else:
+        for i, t in enumerate(rec.frame_timestamps_ns[:stop]):
+            yield int(t), i, None
+
+
+def detect_frames(frames: Iterable[Frame], model: Camera, params: DetectParams, user: dict[str, Path],
+                  progress: Progress, *, frame_timestamps_ns: NDArray[np.int64] | None = None,
+                  total: int | None = None) -> tuple[list[FrameDetections], dict]:
+    """Run the backend over a sequence of frames (a recording's MID frames, a video's frames).
+
+    Args:
+        frames: ``(timestamp_ns, index, image)`` in order, index from 0.
+        model: the camera the images come from (a :class:`KannalaBrandt` or a
+            :class:`~megovista_core.camera.pinhole.Pinhole`).
+        params: the stage's settings (only ``backend`` is read here).
+        user: user inputs (``detections``, ``hand_detector_onnx``).
+        progress: progress callback (0 to 0.9 over the frames).
+        frame_timestamps_ns: (F,) every frame's timestamp, for the replay backend (which
+            checks its file against them); None where replay is not possible.
+        total: the number of frames, for progress only.
 
     Returns:
-        (frames, facts): the raw detections per frame and a summary (backend, frames, fps,
-        timing, and the MID camera as ``mid_camera``).
+        (frames, facts): the raw detections per frame and a summary (backend, frames,
+        timing: ``detect_ms_per_frame`` covers decoding and detection).
     """
-    from megovista_core.recording.reader import Recording
-
-    with Recording(recording_path) as rec:
-        ts = rec.frame_timestamps_ns
-        model = rec.calibration.mid.model
-        backend = make_backend(params.backend, model, ts, user)
-        frames: list[FrameDetections] = []
-        t0 = time.perf_counter()
-        n = len(ts)
-        try:
-            if backend.needs_images:
-                for fr in rec.iter_frames(cameras=["mid"]):
-                    frames.append(FrameDetections(fr.timestamp_ns,
-                                                  backend.detect(fr.image("mid"), fr.timestamp_ns, fr.sequence)))
-                    if fr.sequence % 10 == 0:
-                        progress(0.9 * (fr.sequence + 1) / n, f"frame {fr.sequence + 1}/{n}")
-            else:
-                for i, t in enumerate(ts):
-                    frames.append(FrameDetections(int(t), backend.detect(None, int(t), i)))
-        finally:
-            backend.close()
-        wall = time.perf_counter() - t0
-        fps = rec.fps
-    facts = {"backend": backend.name, "frames": n, "fps": fps,
-             "detect_ms_per_frame": round(1e3 * wall / max(n, 1), 2), "mid_camera": model.to_dict()}
-    return frames, facts
+    ts = np.zeros(0, np.int64) if frame_timestamps_ns is None else frame_timestamps_ns
+    backend = make_backend(params.backend, model, ts, user)
+    out: list[FrameDetections] = []
+    t0 = time.perf_counter()
+    try:
+        for t, i, image in frames:
+            out.append(FrameDetections(int(t), backend.detect(image, int(t), int(i))))
+            if total and i % 10 == 0:
+                progress(0.9 * (i + 1) / total, f"frame {i + 1}/{total}")
+    finally:
+        backend.close()
+    wall = time.perf_counter() - t0
+    facts = {"backend": backend.name, "frames": len(out),
+             "detect_ms_per_frame": round(1e3 * wall / max(len(out), 1), 2)}
+    return out, facts
 
 
-def run(params: DetectParams, inputs: StageInputs, workdir: Path, progress: Progress) -> StageResult:
-    from megovista_core.camera.kannala_brandt import KannalaBrandt
+def track_frames(frames: list[FrameDetections], model: Camera, fps: float, params: FrontendParams,
+                 facts: dict) -> tuple[TrackResult, dict]:
+    """Ownership and tracking of :func:`detect_frames`' output, and the stage's summary.
 
-    kind = resolve_backend(params.backend, inputs.user)
-    progress(0.0, f"detecting ({kind})")
-    frames, facts = detect_frames(inputs.recording, params, inputs.user, progress)
-    model = KannalaBrandt.from_dict(facts.pop("mid_camera"))
-    progress(0.9, "ownership and tracking")
-    result = track_and_assign(frames, model, facts["fps"], params.frontend)
-    write_frames(workdir / TRACKS_FILE, result.frames, with_tracking=True)
+    Returns:
+        (result, summary): the tracks and ``facts`` with the hand, track and side counts added.
+    """
+    result = track_and_assign(frames, model, fps, params)
     hands = [h for fr in result.frames for h in fr.hands]
     summary = dict(facts)
     summary.update({
+        "fps": fps,
         "hands": len(hands),
         "wearer_hands": sum(h.owner == "wearer" for h in hands),
         "other_hands": sum(h.owner == "other" for h in hands),
@@ -114,8 +151,25 @@ def run(params: DetectParams, inputs: StageInputs, workdir: Path, progress: Prog
         "wearer_right_frames": sum(any(h.owner == "wearer" and h.handedness == "right" for h in fr.hands)
                                    for fr in result.frames),
         "demoted_by_one_per_side": result.n_demoted, "side_swapped": result.n_side_swapped,
-        "hand_model_for_reach": "built-in MANO-compatible skeleton (joints only, not official MANO)",
     })
+    return result, summary
+
+
+def run(params: DetectParams, inputs: StageInputs, workdir: Path, progress: Progress) -> StageResult:
+    from megovista_core.recording.reader import Recording
+
+    kind = resolve_backend(params.backend, inputs.user)
+    progress(0.0, f"detecting ({kind})")
+    with Recording(inputs.recording) as rec:
+        model = rec.calibration.mid.model
+        fps = rec.fps
+        frames, facts = detect_frames(recording_frames(rec, needs_images(params, inputs.user)), model, params,
+                                      inputs.user, progress, frame_timestamps_ns=rec.frame_timestamps_ns,
+                                      total=rec.num_frames)
+    progress(0.9, "ownership and tracking")
+    result, summary = track_frames(frames, model, fps, params.frontend, facts)
+    write_frames(workdir / TRACKS_FILE, result.frames, with_tracking=True)
+    summary["hand_model_for_reach"] = "built-in MANO-compatible skeleton (joints only, not official MANO)"
     progress(1.0, "done")
     return StageResult([TRACKS_FILE], summary)
 
