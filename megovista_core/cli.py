@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Sequence
@@ -78,13 +79,17 @@ def cmd_process(a: argparse.Namespace) -> int:
     plan = local_plan(a.stages)
     inputs = {"detections": a.detections, "mano_dir": a.mano_dir, "stereo_onnx": a.stereo_onnx,
               "hand_detector_onnx": a.hand_detector_onnx, **dict(a.input or [])}
+    t0 = time.perf_counter()
     runs = run_local(Path(a.recording), out / "work", plan, a.params, inputs,
-                     progress_factory=progress_printer)
+                     progress_factory=progress_printer, cpus=a.cpus)
+    wall = time.perf_counter() - t0
     manifest = publish_labels(plan, runs, out)
     for name, r in runs.items():
-        state = "reused" if r.skipped else f"{r.manifest['wall_time_s']:.1f} s"
+        m = r.manifest
+        state = ("reused" if r.skipped else f"{m['wall_time_s']:.1f} s wall, {m.get('cpu_time_s', 0):.1f} s CPU "
+                 f"on {m.get('cpus') or '?'} CPU(s), {m.get('decode', {}).get('cpu_s', 0):.1f} s decoding")
         print(f"{name:>8}: {state}  ({r.folder})")
-    print(f"labels in {out} ({manifest.name} written)")
+    print(f"labels in {out} ({manifest.name} written); {wall:.1f} s end to end")
     return 0
 
 
@@ -181,6 +186,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help='stage parameters, nested JSON (or @FILE): \'{"qc": {"gates": {"max_scale_error": 0.03}}}\'; '
                          '{"detect": {"preset": "mediapipe"}} picks a preset')
     pr.add_argument("--stages", nargs="+", help="stages to run (dependencies are added)")
+    pr.add_argument("--cpus", type=int, default=None,
+                    help="CPU budget (default: the machine's cores): stages whose inputs are ready run "
+                         "side by side, threads capped at each one's share; 1 runs them one after another")
     pr.set_defaults(func=cmd_process)
 
     h = sub.add_parser("handeye", help="solve cluster_from_rig from a calibration capture")

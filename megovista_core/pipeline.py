@@ -1,8 +1,10 @@
 """The in-process runner (``megovista process``, the demo, the benchmark) and the label folder.
 
-It executes a :class:`~megovista_core.plan.Plan` stage after stage with
-:func:`~megovista_core.stage.run_stage` — the same planner, keys and executor the service's
-workers use — under ``{root}/{stage}/{input_hash}/``, so a re-run skips what is done.
+It executes a :class:`~megovista_core.plan.Plan` with :func:`~megovista_core.stage.run_stage` —
+the same planner, keys and executor the service's workers use — under
+``{root}/{stage}/{input_hash}/``, so a re-run skips what is done. Stages whose dependencies are
+done run at the same time within a CPU budget (``head`` beside ``detect → depth``;
+:mod:`megovista_core.scheduler`); a budget of 1 runs them one after another.
 """
 
 from __future__ import annotations
@@ -17,7 +19,8 @@ from megovista_core.errors import InputError, MegovistaError
 from megovista_core.params import Params
 from megovista_core.plan import Plan, make_plan
 from megovista_core.progress import Progress, silent
-from megovista_core.stage import MANIFEST, StageInputs, StageRun, content_sha256, run_stage
+from megovista_core.scheduler import StageJob, cpu_budget, run_stages
+from megovista_core.stage import MANIFEST, StageInputs, StageRun, content_sha256
 
 
 def local_plan(stages: list[str] | tuple[str, ...] | None = None) -> Plan:
@@ -46,7 +49,8 @@ def check_user_inputs(plan: Plan, recording: Path, inputs: Mapping[str, Path]) -
 def run_local(recording: Path, root: Path, plan: Plan | None = None,
               params: Mapping[str, Mapping[str, Any] | Params] | None = None,
               inputs: Mapping[str, Path | None] | None = None,
-              progress_factory: Callable[[str], Progress] | None = None) -> dict[str, StageRun]:
+              progress_factory: Callable[[str], Progress] | None = None, *,
+              cpus: int | None = None) -> dict[str, StageRun]:
     """Run a plan in-process under ``root/{stage}/{input_hash}/``.
 
     Args:
@@ -57,12 +61,22 @@ def run_local(recording: Path, root: Path, plan: Plan | None = None,
             instance; validated before any stage runs).
         inputs: user inputs by name (``detections``, ``mano_dir``, ...); ``None`` values are
             dropped.
-        progress_factory: stage name -> progress callback.
+        progress_factory: stage name -> progress callback (called in this process, from the
+            thread that waits on the stage).
+        cpus: the CPU budget (default: the machine's cores): stages whose dependencies are done
+            run at the same time, each with a share of it and its threads capped at that share
+            (:func:`megovista_core.scheduler.run_stages`); 1 runs them one after another here.
+            The folders and files do not depend on it.
 
     Returns:
         stage name -> its run, in plan order.
+
+    Raises:
+        MegovistaError: from the stage that failed, ``stage`` set to its name (stages running
+            beside it are stopped); InputError for a bad recording, input, parameter or budget.
     """
     plan = plan or make_plan()
+    budget = cpu_budget(cpus)
     recording = Path(recording)
     if not recording.is_file():
         raise InputError(f"recording {recording} does not exist", topic=str(recording))
@@ -70,21 +84,18 @@ def run_local(recording: Path, root: Path, plan: Plan | None = None,
     given = {k: Path(v) for k, v in (inputs or {}).items() if v is not None}
     input_sha = check_user_inputs(plan, recording, given)
     rec_sha = content_sha256(recording)
-    runs: dict[str, StageRun] = {}
-    for name in plan.stages:
+    keys: dict[str, str] = {}
+    jobs: dict[str, StageJob] = {}
+    for name in plan.stages:  # every key is known before any stage runs
         spec = plan.specs[name]
         p = built.get(name) or plan.params(name)
-        key = plan.key(name, p, rec_sha, {d: runs[d].input_hash for d in plan.deps(name)}, input_sha)
+        keys[name] = plan.key(name, p, rec_sha, {d: keys[d] for d in plan.deps(name)}, input_sha)
         mine = {k: v for k, v in given.items() if k in spec.input_names}
-        stage_inputs = StageInputs(recording, {d: runs[d].folder for d in plan.deps(name)}, mine,
+        stage_inputs = StageInputs(recording, {d: jobs[d].folder for d in plan.deps(name)}, mine,
                                    {"recording": rec_sha, **{k: input_sha[k] for k in mine}})
-        try:
-            runs[name] = run_stage(spec, p, stage_inputs, Path(root) / name / key, key,
-                                   progress_factory(name) if progress_factory else silent)
-        except MegovistaError as e:
-            e.stage = name  # type: ignore[attr-defined]
-            raise
-    return runs
+        jobs[name] = StageJob(spec, p, stage_inputs, Path(root) / name / keys[name], keys[name],
+                              progress_factory(name) if progress_factory else silent)
+    return run_stages(plan.stages, {n: plan.deps(n) for n in plan.stages}, jobs, budget)
 
 
 def publish_labels(plan: Plan, runs: Mapping[str, StageRun], out: Path) -> Path:
