@@ -84,7 +84,7 @@ def run_short(out: Path, plan: list[BenchEpisode], kitti: list[Path]) -> dict[st
     for ep in plan:
         folder = ensure_episode(ep, out / "episodes", progress=progress_printer(f"sim {ep.name}"))
         labels = out / "labels" / ep.name
-        manifests, _ = _process(folder / "recording.mcap", labels, ["head"], None)
+        manifests, _, _, _ = _process(folder / "recording.mcap", labels, ["head"], None)
         est = read_tum(labels / TRAJECTORY_FILE)
         true_s = truth_scale(est, folder / "truth" / "world_from_rig.tum")
         if ep.calibration:
@@ -123,7 +123,7 @@ def _kitti_rows(src: Path, work: Path) -> list[dict]:
         import_kitti(src, rec, reference_dir=ref)
     X = read_cluster_from_rig(ref / "cluster_from_rig.json")
     t0 = time.perf_counter()
-    manifests, folders = _process(rec, work / "labels", ["head"], None)
+    manifests, folders, _, _ = _process(rec, work / "labels", ["head"], None)
     est = read_tum(work / "labels" / TRAJECTORY_FILE)
     rows = [_row(f"kitti/{src.name}", "MEgoVista head", protocol_scores(est, ref, X), None,
                  manifests["head"]["wall_time_s"])]

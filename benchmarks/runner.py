@@ -7,7 +7,10 @@ baseline reconstructs the same keyframes from MID alone. One more episode, like 
 ones but with every kind of detector failure planted in its detections, goes through the
 pipeline for the yield table only (:mod:`benchmarks.yield_table`; it stays out of the head and
 hand tables, whose rows are clean episodes). Tables are printed side by side
-with the paper's and written to ``OUT/bench.md`` and ``OUT/bench.json``.
+with the paper's and written to ``OUT/bench.md`` and ``OUT/bench.json``, with the profile of
+every scored episode (:mod:`benchmarks.profile_table`: per stage wall, CPU and decode time and
+peak memory, the whole against the episode's decode floor). The stages run within a CPU budget
+(``cpus``, default the machine's cores; :func:`megovista_core.pipeline.run_local`).
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import numpy as np
 from benchmarks.episodes import bench_plan, ensure_episode
 from benchmarks.hands_table import average_rows, format_hand_table, hand_rows_for_episode
 from benchmarks.head_table import baseline_scores, format_head_table, session_rows
+from benchmarks.profile_table import decode_floor, format_profile_table, profile_rows
 from benchmarks.yield_table import format_yield_table, planted_episode, yield_rows
 from megovista_core.eval.handeye import handeye_from_folders
 from megovista_core.eval.protocol import evaluate_episode, read_cluster_from_rig
@@ -30,16 +34,23 @@ from megovista_core.pipeline import local_plan, publish_labels, run_local
 from megovista_core.progress import progress_printer
 
 
-def _process(recording: Path, out: Path, names: list[str] | None, detections: Path | None) -> tuple[dict, dict]:
+def _process(recording: Path, out: Path, names: list[str] | None, detections: Path | None,
+             cpus: int | None = None) -> tuple[dict, dict, float, list[str]]:
+    """Run the plan; (manifests, folders, the run's wall time in seconds, the stages reused)."""
     plan = local_plan(names)
+    t0 = time.perf_counter()
     runs = run_local(recording, out / "work", plan, inputs={"detections": detections},
-                     progress_factory=progress_printer)
+                     progress_factory=progress_printer, cpus=cpus)
+    wall = time.perf_counter() - t0
     publish_labels(plan, runs, out)
-    return {n: r.manifest for n, r in runs.items()}, {n: r.folder for n, r in runs.items()}
+    return ({n: r.manifest for n, r in runs.items()}, {n: r.folder for n, r in runs.items()}, wall,
+            [n for n, r in runs.items() if r.skipped])
 
 
-def run_bench(out: Path, quick: bool = False, with_baseline: bool = True, with_depth: bool = True) -> dict:
-    """Run the benchmark into ``out`` and return everything measured."""
+def run_bench(out: Path, quick: bool = False, with_baseline: bool = True, with_depth: bool = True,
+              cpus: int | None = None) -> dict:
+    """Run the benchmark into ``out`` and return everything measured (``cpus``: the stages'
+    CPU budget, default the machine's cores)."""
     t_start = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     plan = bench_plan(quick)
@@ -54,7 +65,7 @@ def run_bench(out: Path, quick: bool = False, with_baseline: bool = True, with_d
         folder = ensure_episode(ep, out / "episodes", progress=progress_printer(f"sim {ep.name}"))
         labels = out / "labels" / ep.name
         if ep.calibration:
-            _process(folder / "recording.mcap", labels, ["head"], None)
+            _process(folder / "recording.mcap", labels, ["head"], None, cpus)
             he = handeye_from_folders(labels, folder / "reference")
             (labels / "cluster_from_rig.json").write_text(json.dumps(he.cluster_from_rig.to_dict(), indent=2) + "\n")
             X[ep.day] = he.cluster_from_rig
@@ -65,7 +76,8 @@ def run_bench(out: Path, quick: bool = False, with_baseline: bool = True, with_d
                                "error_vs_truth_deg": float(np.degrees(np.linalg.norm(so3_log(err.R)))),
                                "error_vs_truth_mm": float(1000 * np.linalg.norm(err.t))}
             continue
-        manifests, folders = _process(folder / "recording.mcap", labels, None, folder / "detections.jsonl")
+        manifests, folders, wall, reused = _process(folder / "recording.mcap", labels, None, folder / "detections.jsonl",
+                                                    cpus)
         if "qc" in manifests:
             yields.append(yield_rows(ep.name, folder, labels))
         if ep.cfg.plants:
@@ -76,7 +88,9 @@ def run_bench(out: Path, quick: bool = False, with_baseline: bool = True, with_d
                "head_wall_s": manifests["head"]["wall_time_s"],
                "stage_wall_s": {n: m["wall_time_s"] for n, m in manifests.items()},
                "stage_peak_rss_gib": {n: m["peak_rss_bytes"] / 2**30 for n, m in manifests.items()},
-               "head_timings_s": manifests["head"]["summary"].get("timings_s")}
+               "head_timings_s": manifests["head"]["summary"].get("timings_s"),
+               "profile": profile_rows(manifests, wall, decode_floor(folder / "recording.mcap")),
+               "reused_stages": reused}
         if "mano" in folders:
             row["hands_rows"] = hand_rows_for_episode(
                 folder, labels, labels.parent / f"calib-d{ep.day}" / "cluster_from_rig.json", folders["mano"],
@@ -103,6 +117,12 @@ def run_bench(out: Path, quick: bool = False, with_baseline: bool = True, with_d
 
         tables["depth"] = depth_bench(quick=quick)
         text += [format_depth_table(tables["depth"]), ""]
+    if results:
+        tables["profile"] = {r["name"]: r["profile"] for r in results}
+        text += [format_profile_table(tables["profile"]), ""]
+        reused = {r["name"]: r["reused_stages"] for r in results if r["reused_stages"]}
+        if reused:
+            text += [f"(stages reused from an earlier run, their times are that run's: {reused})", ""]
     text.append("hand-eye per day: " + json.dumps(handeye))
     for r in results:
         text.append(f"{r['name']}: stage wall s {r['stage_wall_s']}, peak GiB "
