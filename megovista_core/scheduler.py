@@ -252,9 +252,31 @@ class StageProcess:
                 shutil.rmtree(tmp, ignore_errors=True)
 
 
-def run_isolated(job: StageJob, cpus: int) -> StageRun:
-    """Run ``job`` in a process of its own with ``cpus`` threads, blocking; see :class:`StageProcess`."""
-    return StageProcess(job, cpus).start().wait()
+def run_stage_isolated(spec: StageSpec, params: Params, inputs: StageInputs, folder: Path, key: str,
+                       progress: Progress = silent, *, cpus: int) -> StageRun:
+    """:func:`~megovista_core.stage.run_stage` in a process of its own with ``cpus`` threads,
+    blocking, with the same arguments (a finished folder is reused here, with no process); see
+    :class:`StageProcess`. What ``progress`` raises stops the process and is raised."""
+    folder = Path(folder)
+    if read_manifest(folder) is not None:
+        return run_stage(spec, params, inputs, folder, key, progress)
+    return StageProcess(StageJob(spec, params, inputs, folder, key, progress), cpus).start().wait()
+
+
+def _independent_pair(order: tuple[str, ...], deps: Mapping[str, tuple[str, ...]]) -> bool:
+    """Whether two of the stages depend on each other neither directly nor not (so may run at once)."""
+    above: dict[str, set[str]] = {}
+    for n in order:
+        above[n] = set(deps[n]).union(*(above[d] for d in deps[n] if d in above))
+    return any(b not in above[a] and a not in above[b] for i, a in enumerate(order) for b in order[i + 1:])
+
+
+def _warm_forkserver() -> None:
+    """Start the forkserver (its imports take seconds) while the first stage runs here."""
+    if _context().get_start_method() == "forkserver":
+        from multiprocessing import forkserver
+
+        forkserver.ensure_running()
 
 
 def _shares(free: int, k: int) -> list[int]:
@@ -294,6 +316,8 @@ def run_stages(order: tuple[str, ...], deps: Mapping[str, tuple[str, ...]], jobs
             e.stage = name  # type: ignore[attr-defined]
         return e
 
+    if cpus > 1 and _independent_pair(order, deps):
+        threading.Thread(target=_warm_forkserver, daemon=True, name="megovista-forkserver").start()
     try:
         while pending or running:
             ready = [n for n in pending if all(d in done for d in deps[n])]
