@@ -52,7 +52,7 @@ class PerspectiveView:
     fov_deg: float
     name: str = ""
     _maps: tuple[NDArray[np.float32], NDArray[np.float32]] | None = field(default=None, repr=False)
-    _key: tuple | None = field(default=None, repr=False)
+    _key: str | None = field(default=None, repr=False)
 
     @property
     def focal(self) -> float:
@@ -101,7 +101,7 @@ class PerspectiveView:
 
     def maps(self, model: KannalaBrandt) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
         """``cv2.remap`` maps (size, size) float32 of the view into the fisheye (cached)."""
-        key = (model.width, model.height, model.fx, model.fy, model.cx, model.cy, tuple(model.k))
+        key = repr(model.to_dict())
         if self._maps is None or self._key != key:
             g = np.arange(self.size, dtype=np.float64)
             uu, vv = np.meshgrid(g, g)

@@ -1,20 +1,32 @@
-"""The ``mediapipe`` detection backend: MediaPipe Hands on virtual perspective views.
+"""The ``mediapipe`` detection backend: MediaPipe's hand networks, tracking first.
 
-MediaPipe's hand models as shipped in the ``mediapipe`` 0.10.21 wheel (palm detector +
-21-landmark model, ``mp.solutions.hands``) were trained on ordinary photographs, so the MID
-fisheye image is first cut into pinhole views (:mod:`megovista_core.camera.views`) covering
-the central and lower field; the landmarks found in each view are carried back to fisheye
-pixels through the same rays (KB model), and a hand seen in two overlapping views is kept
-once (the copy nearer its view's centre). Facts of the model that shape this code:
+The networks are the ones the ``mediapipe`` 0.10.21 wheel ships (palm detector and
+21-landmark model), run directly with LiteRT (:mod:`~megovista_core.detect.hand_models`)
+rather than through ``mp.solutions.hands``: that graph chooses its own crops on the image it
+is given and cannot be handed one, while tracking on a fisheye needs exactly that.
 
-* its handedness label assumes a mirrored (selfie) image; our views are not mirrored, so the
-  label is swapped;
-* it reports no per-landmark confidence and no presence score through this API: a hand's
-  ``score`` is its handedness-classification score and every keypoint gets that confidence,
-  lowered where the landmark leaves its view or the lens;
-* ``static_image_mode=False`` (tracking, one MediaPipe graph per view) runs the palm
-  detector only when a view has lost its hands — the mode for video; ``True`` runs it on
-  every frame (photographs).
+Per frame, in order:
+
+1. **Follow every live track.** Its crop is predicted from its previous landmarks as
+   MediaPipe predicts it (the box of the palm and knuckle landmarks, turned so the wrist →
+   middle-knuckle direction points up, doubled and shifted towards the fingers), but as a
+   perspective view of the camera (:class:`Crop`): an upright, undistorted 224² patch sampled
+   straight from the fisheye at the lens' own resolution, wherever the hand is in the field.
+   The landmark model alone answers for it: landmarks, presence, handedness. A track whose
+   presence falls below ``min_tracking_confidence`` ends.
+2. **Find new hands only now and then.** The palm detector runs on virtual views of the lower
+   and central field (:func:`~megovista_core.camera.views.lower_field_views`, 192² each, or one
+   view of a whole pinhole image) when no track is live or every ``palm_interval_s``; a palm
+   not on a live track's hand starts a track once the landmark model confirms it.
+3. Tracks that converge on one hand are merged (the older one stays); at most ``max_hands``.
+
+Keypoints come back through the same rays into the camera's pixels; a hand's ``score`` is its
+presence, each keypoint's confidence that score (halved outside the crop, zero outside the
+image or lens). Handedness is the track's mean of the per-frame probability. In
+``static_image_mode`` (photographs) every call starts afresh and runs the palm detector.
+The camera may be any model with the KB interface (``project``, ``unproject``, ``in_image``):
+a recording's :class:`~megovista_core.camera.kannala_brandt.KannalaBrandt` or a
+:class:`~megovista_core.camera.pinhole.Pinhole` for plain video and photographs.
 """
 
 from __future__ import annotations
@@ -26,13 +38,16 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from megovista_core.camera.kannala_brandt import KannalaBrandt
-from megovista_core.camera.views import PerspectiveView, ViewLayout, lower_field_views
+from megovista_core.camera.views import PerspectiveView, ViewLayout, lower_field_views, view_towards
 from megovista_core.detect.detections import HandDetection
+from megovista_core.detect.hand_models import LANDMARK_SIZE, PALM_SIZE, HandLandmarkModel, Landmarks, Palm, PalmDetector
 from megovista_core.geometry.boxes import keypoint_box
-from megovista_core.params import Params
+from megovista_core.params import Params, bad
 
 Array = NDArray[np.float64]
+# Landmarks MediaPipe's landmarks-to-rect step uses (wrist, thumb CMC/MCP/IP, index MCP/PIP,
+# middle MCP/PIP, ring MCP/PIP, pinky MCP/PIP) and the knuckles that set the hand's direction.
+_PALM_SET = np.array([0, 1, 2, 3, 5, 6, 9, 10, 13, 14, 17, 18])
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -40,78 +55,69 @@ class MediaPipeParams(Params):
     """Settings of the MediaPipe backend.
 
     Attributes:
-        layout: the virtual views.
+        layout: the virtual views the palm detector looks through (fisheye cameras; a pinhole
+            camera is seen through one view of its whole image).
         model_complexity: 0 (lite) or 1 (full) landmark model.
-        static_image_mode: detect palms on every frame (True) or track (False).
+        static_image_mode: photographs — every call starts afresh (no tracking).
         min_detection_confidence: palm-detector threshold.
-        min_tracking_confidence: landmark-presence threshold for keeping a track.
-        max_hands_per_view: hands MediaPipe may return per view.
+        min_tracking_confidence: landmark presence below which a track ends (and a new palm is
+            not confirmed).
+        max_hands: live tracks at most (the wearer's two hands and bystanders').
+        expected_hands: while fewer tracks live, the palm detector runs on every frame (the
+            wearer's two hands are in view most of the time).
+        palm_interval_s: otherwise it looks for new hands this often.
+        zoom_tiles: besides the views, one zoomed tile (0.6× the field) per palm run, in turn.
+        palm_rotations_deg: the views are also seen turned by these angles (the palm detector
+            misses hands that enter the image sideways).
         duplicate_radius: two hands whose mean keypoint distance is below this fraction of
             the larger box diagonal are one hand.
         box_margin: the box around the keypoints grows by this fraction of its size.
-        clahe: equalise each view's contrast (CLAHE on luminance) before detection — for dim
-            footage such as headset SLAM cameras.
+        clahe: equalise contrast (CLAHE on luminance) of views and crops — dim footage such as
+            headset SLAM cameras.
+        threads: LiteRT interpreter threads per network.
+        landmark_model, palm_model: paths of ``.tflite`` files replacing the wheel's.
     """
 
-    layout: ViewLayout = field(default_factory=ViewLayout)
+    layout: ViewLayout = field(default_factory=lambda: ViewLayout(size=PALM_SIZE))
     model_complexity: int = 1
     static_image_mode: bool = False
     min_detection_confidence: float = 0.5
     min_tracking_confidence: float = 0.5
-    max_hands_per_view: int = 4
+    max_hands: int = 4
+    expected_hands: int = 2
+    zoom_tiles: bool = True
+    palm_rotations_deg: tuple[int, ...] = ()
+    palm_interval_s: float = 0.2
     duplicate_radius: float = 0.25
     box_margin: float = 0.1
     clahe: bool = False
+    threads: int = 1
+    landmark_model: str | None = None
+    palm_model: str | None = None
 
-
-def _solution(params: MediaPipeParams, static: bool, max_hands: int) -> Any:
-    import mediapipe as mp
-
-    return mp.solutions.hands.Hands(static_image_mode=static, max_num_hands=max_hands,
-                                    model_complexity=params.model_complexity,
-                                    min_detection_confidence=params.min_detection_confidence,
-                                    min_tracking_confidence=params.min_tracking_confidence)
+    def validate(self) -> None:
+        if self.model_complexity not in (0, 1):
+            raise bad("model_complexity", f"0 (lite) or 1 (full), got {self.model_complexity}")
+        for name in ("max_hands", "threads"):
+            if getattr(self, name) < 1:
+                raise bad(name, f"must be >= 1, got {getattr(self, name)}")
+        if self.palm_interval_s < 0:
+            raise bad("palm_interval_s", f"must be >= 0, got {self.palm_interval_s}")
 
 
 @dataclass
 class ViewHand:
-    """One hand as MediaPipe reports it in one (perspective) image.
+    """One hand as found in one ordinary (perspective) image.
 
     Attributes:
         uv: (21, 2) pixels of that image (pixel centres at integers).
         handedness: ``left``/``right`` for the un-mirrored image.
-        score: handedness-classification score.
+        score: the hand's presence score.
     """
 
     uv: Array
     handedness: str
     score: float
-
-
-def run_solution(solution: Any, image_bgr: NDArray[np.uint8]) -> list[ViewHand]:
-    """Run a MediaPipe Hands solution on one ordinary (perspective, un-mirrored) image.
-
-    Args:
-        solution: an ``mp.solutions.hands.Hands``.
-        image_bgr: (H, W, 3) uint8 BGR, or (H, W) gray.
-
-    Returns:
-        The hands found, handedness corrected for the selfie convention.
-    """
-    img = image_bgr if image_bgr.ndim == 3 else cv2.cvtColor(image_bgr, cv2.COLOR_GRAY2BGR)
-    rgb = np.ascontiguousarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
-    res = solution.process(rgb)
-    H, W = rgb.shape[:2]
-    out: list[ViewHand] = []
-    if not res.multi_hand_landmarks:
-        return out
-    for lm, hd in zip(res.multi_hand_landmarks, res.multi_handedness):
-        uv = np.array([[p.x * W - 0.5, p.y * H - 0.5] for p in lm.landmark], dtype=np.float64)
-        c = hd.classification[0]
-        # The label is for a mirrored image: "Left" is the right hand of an un-mirrored one.
-        side = "right" if c.label.lower() == "left" else "left"
-        out.append(ViewHand(uv, side, float(c.score)))
-    return out
 
 
 _CLAHE = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(4, 4))
@@ -126,56 +132,158 @@ def equalize(img: NDArray[np.uint8]) -> NDArray[np.uint8]:
     return cv2.cvtColor(lab, cv2.COLOR_LAB2BGR)
 
 
-def merge_duplicates(cands: list[tuple[HandDetection, float]], radius: float) -> list[HandDetection]:
-    """Keep one detection per hand among candidates from overlapping views.
+def _frame(rays_z: Array, up_hint: Array) -> Array:
+    """(3, 3) camera_from_crop: columns x, y, z with z along ``rays_z`` and -y towards ``up_hint``."""
+    z = rays_z / np.linalg.norm(rays_z)
+    up = up_hint - (up_hint @ z) * z
+    n = np.linalg.norm(up)
+    if n < 1e-9:
+        up = np.array([0.0, -1.0, 0.0]) - z[1] * z
+        n = np.linalg.norm(up)
+    y = -up / n
+    x = np.cross(y, z)
+    return np.stack([x, y, z], 1)
 
-    Args:
-        cands: (detection, centrality) pairs; centrality is the keypoints' mean distance from
-            their view's centre in units of the view size (smaller is better).
-        radius: duplicate threshold, fraction of the larger box diagonal.
 
-    Returns:
-        The kept detections, best first.
+@dataclass
+class Crop:
+    """An upright square patch around a hand: a pinhole view of the camera.
+
+    Attributes:
+        cam_from_crop: (3, 3) rotation; the crop's z axis looks at the patch centre, its -y
+            axis is the hand's wrist → fingers direction.
+        half_tan: tangent of half the patch's field of view.
     """
-    order = sorted(range(len(cands)), key=lambda i: (cands[i][1], -cands[i][0].score))
-    kept: list[HandDetection] = []
-    for i in order:
-        d = cands[i][0]
-        dup = False
-        for k in kept:
-            dist = np.linalg.norm(d.keypoints[:, :2] - k.keypoints[:, :2], axis=1).mean()
-            if dist < radius * max(d.diagonal, k.diagonal, 1.0):
-                dup = True
-                break
-        if not dup:
-            kept.append(d)
-    return kept
+
+    cam_from_crop: Array
+    half_tan: float
+
+    @property
+    def focal(self) -> float:
+        return 0.5 * LANDMARK_SIZE / self.half_tan
+
+    def _rays(self, uv: Array) -> Array:
+        c = 0.5 * (LANDMARK_SIZE - 1)
+        v = np.stack([(uv[..., 0] - c) / self.focal, (uv[..., 1] - c) / self.focal, np.ones(uv.shape[:-1])], -1)
+        return v @ self.cam_from_crop.T
+
+    def render(self, image: NDArray[np.uint8], model: Any) -> NDArray[np.uint8]:
+        """The patch (224², bilinear) from a camera image."""
+        g = np.arange(LANDMARK_SIZE, dtype=np.float64)
+        uu, vv = np.meshgrid(g, g)
+        uv, ok = model.project(self._rays(np.stack([uu, vv], -1)))
+        uv[~ok] = -1e4
+        return cv2.remap(image, uv[..., 0].astype(np.float32), uv[..., 1].astype(np.float32),
+                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+    def to_image(self, uv_crop: Array, model: Any) -> tuple[Array, NDArray[np.bool_]]:
+        """Crop pixels -> camera pixels and the model's validity."""
+        return model.project(self._rays(uv_crop))
+
+    @staticmethod
+    def around(rays: Array, start: Array, end: Array, scale: float, shift_up: float) -> "Crop":
+        """MediaPipe's rect rule on rays: the box of ``rays`` in the tangent plane, turned so
+        ``start`` → ``end`` points up, centred, ``scale`` × its longer side, moved ``shift_up``
+        × its height towards the fingers.
+
+        Args:
+            rays: (N, 3) unit rays of the points that span the hand.
+            start, end: (3,) rays setting the hand's direction (wrist, knuckles).
+        """
+        c = rays.mean(0)
+        R = _frame(c, end - start)
+        t = rays @ R
+        p = t[:, :2] / t[:, 2:3]
+        lo, hi = p.min(0), p.max(0)
+        mid = 0.5 * (lo + hi)
+        w, h = hi - lo
+        mid = mid + np.array([0.0, -shift_up * h])
+        centre = R @ np.array([mid[0], mid[1], 1.0])
+        up_cam = R @ np.array([0.0, -1.0, 0.0])
+        R2 = _frame(centre, up_cam)
+        return Crop(R2, max(0.5 * scale * max(w, h), 1e-3))
+
+
+@dataclass
+class _Track:
+    crop: Crop
+    uv: Array
+    ok: NDArray[np.bool_]
+    in_crop: NDArray[np.bool_]
+    presence: float
+    right_sum: float
+    frames: int
+    born: int
 
 
 class MediaPipeDetector:
-    """MediaPipe Hands over virtual perspective views of the MID fisheye image.
+    """MediaPipe's hand networks over a camera's frames, tracking first.
 
     Args:
-        model: the MID camera.
+        model: the camera (KB fisheye or pinhole).
         params: settings.
     """
 
     name = "mediapipe"
     needs_images = True
 
-    def __init__(self, model: KannalaBrandt, params: MediaPipeParams = MediaPipeParams()) -> None:
+    def __init__(self, model: Any, params: MediaPipeParams = MediaPipeParams()) -> None:
         self.model = model
         self.params = params
-        self.views: list[PerspectiveView] = lower_field_views(params.layout)
-        for v in self.views:
+        lm_path = params.landmark_model
+        if lm_path is None:
+            from megovista_core.detect.hand_models import mediapipe_model
+
+            lm_path = str(mediapipe_model("hand_landmark_full" if params.model_complexity else "hand_landmark_lite"))
+        self.landmarks = HandLandmarkModel(lm_path, threads=params.threads)
+        self.palms = PalmDetector(params.palm_model, threads=params.threads,
+                                  min_score=params.min_detection_confidence)
+        self.views, self.tiles = self._palm_views()
+        for v in self.views + self.tiles:
             v.maps(model)
-        self._solutions = [_solution(params, params.static_image_mode, params.max_hands_per_view)
-                           for _ in self.views]
+        self._next_tile = 0
+        self._tracks: list[_Track] = []
+        self._last_palm_ns: int | None = None
+        self._serial = 0
+        self.stats = {"frames": 0, "palm_runs": 0, "landmark_runs": 0}
+
+    def _palm_views(self) -> tuple[list[PerspectiveView], list[PerspectiveView]]:
+        """The views the palm detector always looks through, and the zoomed tiles it looks
+        through one per run, in turn (a hand too small for the whole view is found in a tile)."""
+        from megovista_core.camera.pinhole import Pinhole
+
+        m = self.model
+        p = self.params
+        if isinstance(m, Pinhole):
+            half = max(m.width, m.height) / 2.0
+            fov = 2.0 * np.degrees(np.arctan(half / min(m.fx, m.fy)))
+            axis, _ = m.unproject(np.array([(m.width - 1) / 2.0, (m.height - 1) / 2.0]))
+            views = [view_towards(axis, fov, PALM_SIZE)]
+            tiles = []
+            if p.zoom_tiles and not p.static_image_mode:
+                for fx in (0.3, 0.7):
+                    for fy in (0.3, 0.7):
+                        d, _ = m.unproject(np.array([fx * (m.width - 1), fy * (m.height - 1)]))
+                        tiles.append(view_towards(d, 2.0 * np.degrees(np.arctan(0.6 * half / m.fx)), PALM_SIZE))
+        else:
+            lay = p.layout
+            views = lower_field_views(ViewLayout(directions_deg=lay.directions_deg, fov_deg=lay.fov_deg,
+                                                 size=PALM_SIZE))
+            tiles = []
+            if p.zoom_tiles and not p.static_image_mode:
+                tiles = lower_field_views(ViewLayout(directions_deg=lay.directions_deg, fov_deg=0.6 * lay.fov_deg,
+                                                     size=PALM_SIZE))
+        turned = []
+        for deg in p.palm_rotations_deg:
+            if deg % 360:
+                c, s_ = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+                Rz = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+                turned += [PerspectiveView(v.fish_from_view @ Rz, v.size, v.fov_deg, f"{v.name}_rot{deg}")
+                           for v in views]
+        return views + turned, tiles
 
     def close(self) -> None:
-        for s in self._solutions:
-            s.close()
-        self._solutions = []
+        self._tracks = []
 
     def __enter__(self) -> "MediaPipeDetector":
         return self
@@ -183,49 +291,223 @@ class MediaPipeDetector:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def detect(self, image: NDArray[np.uint8] | None, timestamp_ns: int = 0, index: int = 0) -> list[HandDetection]:
-        """Hands in one MID image.
+    # ------------------------------------------------------------------ steps
+    def _landmark(self, image: NDArray[np.uint8], crop: Crop) -> tuple[Landmarks, Array, NDArray[np.bool_]]:
+        patch = crop.render(image, self.model)
+        if self.params.clahe:
+            patch = equalize(patch)
+        self.stats["landmark_runs"] += 1
+        lm = self.landmarks(cv2.cvtColor(patch, cv2.COLOR_BGR2RGB))
+        uv, ok = crop.to_image(lm.uv, self.model)
+        return lm, uv, ok & self.model.in_image(uv)
+
+    def _crop_from_landmarks(self, uv: Array, ok: NDArray[np.bool_]) -> Crop | None:
+        rays, valid = self.model.unproject(uv)
+        good = ok & valid
+        sel = _PALM_SET[good[_PALM_SET]]
+        if len(sel) < 5 or not good[0]:
+            return None
+        knuckles = [k for k in (5, 9, 13) if good[k]]
+        if not knuckles:
+            return None
+        end = rays[knuckles].mean(0)
+        end = 0.5 * (end + rays[9]) if good[9] else end
+        return Crop.around(rays[sel], rays[0], end, scale=2.0, shift_up=0.1)
+
+    def _crop_from_palm(self, view: PerspectiveView, palm: Palm) -> Crop:
+        corners = palm.center + 0.5 * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * palm.size
+        pts = np.vstack([corners, palm.keypoints[[0, 2]]])
+        rays = view.view_rays(pts) @ view.fish_from_view.T
+        return Crop.around(rays[:4], rays[4], rays[5], scale=2.6, shift_up=0.5)
+
+    def _is_tracked(self, uv_center: Array) -> bool:
+        for tr in self._tracks:
+            box = keypoint_box(tr.uv, tr.ok, 10**9, 10**9, 0.1)
+            if box[0] <= uv_center[0] <= box[2] and box[1] <= uv_center[1] <= box[3]:
+                return True
+        return False
+
+    def _same_hand(self, a: Array, a_ok: NDArray[np.bool_], b: Array, b_ok: NDArray[np.bool_]) -> bool:
+        both = a_ok & b_ok
+        if both.sum() < 5:
+            return False
+        d = float(np.linalg.norm(a[both] - b[both], axis=1).mean())
+        diag = max(float(np.linalg.norm(a[both].max(0) - a[both].min(0))),
+                   float(np.linalg.norm(b[both].max(0) - b[both].min(0))), 1.0)
+        return d < self.params.duplicate_radius * diag
+
+    def _new_track(self, crop: Crop, lm: Landmarks, uv: Array, ok: NDArray[np.bool_], index: int) -> _Track:
+        inside = np.all((lm.uv >= -0.5) & (lm.uv < LANDMARK_SIZE - 0.5), axis=1)
+        self._serial += 1
+        return _Track(crop, uv, ok, inside, lm.presence, lm.right, 1, index)
+
+    def detect(self, image: NDArray[np.uint8] | None, timestamp_ns: int = 0, index: int = 0,
+               seeds: list[Array] | None = None) -> list[HandDetection]:
+        """Hands in one frame (frames in order unless ``static_image_mode``).
 
         Args:
-            image: (H, W, 3) BGR or (H, W) gray MID image of the model's size.
-            timestamp_ns, index: the frame (unused; frames must come in order in tracking mode).
+            image: (H, W, 3) BGR or (H, W) gray image of the camera's size.
+            timestamp_ns: capture time (paces the palm detector).
+            index: the frame's index.
+            seeds: boxes ``(u0, v0, u1, v1)`` in this camera's pixels where a hand is expected
+                (another camera's hand carried over, a hand just lost): each one no live track
+                covers is tried with the landmark model before the palm detector.
 
         Returns:
-            Detections in MID fisheye pixels.
+            Detections in the camera's pixels.
         """
         if image is None:
-            raise ValueError("the mediapipe backend needs the MID image")
+            raise ValueError("the mediapipe backend needs the image")
+        img = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+        p = self.params
+        self.stats["frames"] += 1
+        if p.static_image_mode:
+            self._tracks = []
+        # 1. follow the live tracks
+        kept: list[_Track] = []
+        for tr in self._tracks:
+            crop = self._crop_from_landmarks(tr.uv, tr.ok)
+            if crop is None:
+                continue
+            lm, uv, ok = self._landmark(img, crop)
+            if lm.presence < p.min_tracking_confidence or ok.sum() < 11:
+                continue
+            tr.crop, tr.uv, tr.ok, tr.presence = crop, uv, ok, lm.presence
+            tr.in_crop = np.all((lm.uv >= -0.5) & (lm.uv < LANDMARK_SIZE - 0.5), axis=1)
+            tr.right_sum += lm.right
+            tr.frames += 1
+            if any(self._same_hand(tr.uv, tr.ok, k.uv, k.ok) for k in kept):
+                continue
+            kept.append(tr)
+        self._tracks = kept
+        # 2. seeded hands, then new ones
+        for box in seeds or ():
+            if len(self._tracks) >= p.max_hands:
+                break
+            box = np.asarray(box, dtype=np.float64)
+            if self._is_tracked(0.5 * (box[:2] + box[2:])):
+                continue
+            hit = self.in_box(img, box)
+            if hit is not None and not any(self._same_hand(hit[2], hit[3], t.uv, t.ok) for t in self._tracks):
+                self._tracks.append(self._new_track(*hit, index))
+        due = (len(self._tracks) < p.expected_hands or self._last_palm_ns is None
+               or timestamp_ns - self._last_palm_ns >= p.palm_interval_s * 1e9 or p.static_image_mode)
+        if due and len(self._tracks) < p.max_hands:
+            self._last_palm_ns = int(timestamp_ns)
+            self._find_new(img, index)
+        return [self._detection(tr) for tr in self._tracks]
+
+    def _confirm(self, img: NDArray[np.uint8], crop: Crop) -> tuple[Crop, Landmarks, Array, NDArray[np.bool_]] | None:
+        """The landmark model on a candidate crop, then once more on the crop its own landmarks
+        predict (the crop tracking will see); None when no hand is present."""
+        p = self.params
+        lm, uv, ok = self._landmark(img, crop)
+        if lm.presence < p.min_tracking_confidence or ok.sum() < 11:
+            return None
+        refined = self._crop_from_landmarks(uv, ok)
+        if refined is not None:
+            lm2, uv2, ok2 = self._landmark(img, refined)
+            if lm2.presence >= p.min_tracking_confidence and ok2.sum() >= 11:
+                return refined, lm2, uv2, ok2
+        return crop, lm, uv, ok
+
+    def in_box(self, image: NDArray[np.uint8], box: Array) -> tuple[Crop, Landmarks, Array, NDArray[np.bool_]] | None:
+        """The hand in a box of this camera's pixels, by the landmark model alone (top-down).
+
+        The box's orientation is unknown: the crop (twice the box, square) is tried upright and
+        turned by 90°, 180° and 270°, and the most present answer kept.
+
+        Returns:
+            (crop, landmarks, keypoints in camera pixels, their validity), or None.
+        """
+        img = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+        box = np.asarray(box, dtype=np.float64)
+        corners = np.array([[box[0], box[1]], [box[2], box[1]], [box[2], box[3]], [box[0], box[3]]])
+        rays, ok = self.model.unproject(corners)
+        c_ray, c_ok = self.model.unproject(0.5 * (box[:2] + box[2:]))
+        if not (ok.all() and c_ok):
+            return None
+        best = None
+        base = _frame(c_ray, np.array([0.0, -1.0, 0.0]))
+        for k in range(4):
+            a = 0.5 * np.pi * k
+            up = base @ np.array([np.sin(a), -np.cos(a), 0.0])
+            R = _frame(c_ray, up)
+            t = rays @ R
+            half = float(np.abs(t[:, :2] / t[:, 2:3]).max())
+            hit = self._confirm(img, Crop(R, max(half * 2.0, 1e-3)))
+            if hit is not None and (best is None or hit[1].presence > best[1].presence):
+                best = hit
+        return best
+
+    def _find_new(self, img: NDArray[np.uint8], index: int) -> None:
+        p = self.params
+        self.stats["palm_runs"] += 1
+        found: list[tuple[float, PerspectiveView, Palm]] = []
+        views = list(self.views)
+        if self.tiles:
+            views.append(self.tiles[self._next_tile % len(self.tiles)])
+            self._next_tile += 1
+        for view in views:
+            v = view.render(img, self.model)
+            if p.clahe:
+                v = equalize(v)
+            for palm in self.palms(cv2.cvtColor(v, cv2.COLOR_BGR2RGB)):
+                found.append((palm.score, view, palm))
+        found.sort(key=lambda f: -f[0])
+        for _, view, palm in found:
+            if len(self._tracks) >= p.max_hands:
+                break
+            centre, ok = view.to_fisheye(palm.center, self.model)
+            if not ok or self._is_tracked(centre):
+                continue
+            hit = self._confirm(img, self._crop_from_palm(view, palm))
+            if hit is None or any(self._same_hand(hit[2], hit[3], t.uv, t.ok) for t in self._tracks):
+                continue
+            self._tracks.append(self._new_track(*hit, index))
+
+    def _detection(self, tr: _Track) -> HandDetection:
         m = self.model
-        cands: list[tuple[HandDetection, float]] = []
-        for view, sol in zip(self.views, self._solutions):
-            img = view.render(image, m)
-            if self.params.clahe:
-                img = equalize(img)
-            for h in run_solution(sol, img):
-                uv, ok = view.to_fisheye(h.uv, m)
-                inside_view = np.all((h.uv >= -0.5) & (h.uv < view.size - 0.5), axis=1)
-                ok = ok & m.in_image(uv)
-                if ok.sum() < 11:
-                    continue
-                conf = np.where(ok & inside_view, h.score, np.where(ok, 0.5 * h.score, 0.0))
-                kp = np.concatenate([uv, conf[:, None]], 1)
-                box = keypoint_box(uv, ok, m.width, m.height, self.params.box_margin)
-                centrality = float(np.linalg.norm(h.uv - view.center, axis=1).mean() / view.size)
-                cands.append((HandDetection(box, h.score, h.handedness, kp), centrality))
-        return merge_duplicates(cands, self.params.duplicate_radius)
+        conf = np.where(tr.ok & tr.in_crop, tr.presence, np.where(tr.ok, 0.5 * tr.presence, 0.0))
+        kp = np.concatenate([tr.uv, conf[:, None]], 1)
+        box = keypoint_box(tr.uv, tr.ok, m.width, m.height, self.params.box_margin)
+        side = "right" if tr.right_sum / tr.frames >= 0.5 else "left"
+        return HandDetection(box, tr.presence, side, kp)
 
 
 class PerspectiveLandmarker:
-    """MediaPipe on one ordinary image (photographs; also the crops of the ONNX backend)."""
+    """The backend on one ordinary photograph (a pinhole camera of the image, no tracking)."""
 
     def __init__(self, params: MediaPipeParams = MediaPipeParams(), max_hands: int = 4) -> None:
-        self._solution = _solution(params, True, max_hands)
+        self.params = params.replace({"static_image_mode": True, "max_hands": max_hands})
+        self._det: dict[tuple[int, int], MediaPipeDetector] = {}
+
+    def _detector(self, image_bgr: NDArray[np.uint8]) -> MediaPipeDetector:
+        from megovista_core.camera.pinhole import Pinhole
+
+        H, W = image_bgr.shape[:2]
+        det = self._det.get((W, H))
+        if det is None:
+            # the image's own field of view does not matter for a pinhole seen whole: any focal
+            # gives the same view and crops; 60° keeps the tangent plane well conditioned.
+            det = self._det[(W, H)] = MediaPipeDetector(Pinhole.from_fov(W, H, 60.0), self.params)
+        return det
 
     def __call__(self, image_bgr: NDArray[np.uint8]) -> list[ViewHand]:
-        return run_solution(self._solution, image_bgr)
+        det = self._detector(image_bgr)
+        return [ViewHand(d.keypoints[:, :2], d.handedness, d.score) for d in det.detect(image_bgr)]
+
+    def in_box(self, image_bgr: NDArray[np.uint8], box: Array) -> ViewHand | None:
+        """The hand in a given box ``(u0, v0, u1, v1)`` (top-down: the landmark model alone)."""
+        det = self._detector(image_bgr)
+        hit = det.in_box(image_bgr, box)
+        if hit is None:
+            return None
+        _, lm, uv, _ = hit
+        return ViewHand(uv, "right" if lm.right >= 0.5 else "left", lm.presence)
 
     def close(self) -> None:
-        self._solution.close()
+        self._det = {}
 
     def __enter__(self) -> "PerspectiveLandmarker":
         return self
@@ -234,5 +516,4 @@ class PerspectiveLandmarker:
         self.close()
 
 
-__all__ = ["MediaPipeDetector", "MediaPipeParams", "PerspectiveLandmarker", "ViewHand", "equalize",
-           "merge_duplicates", "run_solution"]
+__all__ = ["Crop", "MediaPipeDetector", "MediaPipeParams", "PerspectiveLandmarker", "ViewHand", "equalize"]
