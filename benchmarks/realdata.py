@@ -1,38 +1,62 @@
-"""The ``mediapipe`` backend on real hand images: PCK, detection recall, and a real fisheye clip.
+"""The front end on real data, with the field's metrics: ``megovista bench --real DIR [--json FILE]``.
 
 Reproducible with::
 
-    python -m benchmarks.realdata ../shared/realdata [--json OUT]
+    megovista bench --real ../shared/realdata --json realdata.json [--out bench]
+    python -m benchmarks.realdata ../shared/realdata [--json OUT] [--out DIR]
 
-Three measurements, each on data read from the shared real-data folder (never copied):
+Every measurement reads the shared real-data folder (never copied); a folder that is absent
+is reported as ``{"absent": PATH}`` and its figures as absent, never fatal. Figures carry
+names scripts can read (``freihand.pck_0_2``, ``aria_gen2.matched``,
+``hot3d_clips.two_hands_fraction``, ...: :func:`figure`), and :data:`TARGETS` holds the
+must-reach column of issue 13 that the printed table and the real-data test both use.
 
-* **PCK@0.1** against the FreiHAND and CMU Panoptic 2D labels (``hands/mmpose/tests/data``):
-  a predicted keypoint is correct when it lies within 0.1 · max(box width, box height) of
-  the label; the box is the label's own ``bbox``. Two protocols: *crop* (top-down, the usual
-  one for keypoint accuracy: MediaPipe on a square crop of twice the box around its centre)
-  and *fisheye* (the backend as it runs on footage: the photograph is warped into a synthetic
-  190° KB fisheye image, seen through the backend's virtual views, keypoints mapped back
-  through the KB model and compared with the labels carried into the fisheye the same way).
-  A hand not found counts its keypoints as wrong.
+* **PCK** on the 2D labels of FreiHAND, CMU Panoptic, OneHand10K (``hands/mmpose/tests/data``)
+  and InterHand2.6M (the same folder's ``interhand2.6m``: its 3D world joints projected with
+  its cameras, its joint order mapped to OpenPose's, :func:`load_interhand`): a predicted
+  keypoint is correct within ``alpha · max(box w, box h)`` of the label (alpha 0.1 and 0.2),
+  the box being the label's; MediaPipe (:class:`PerspectiveLandmarker`) on a square crop of
+  3× the box around its centre (``pck_0_1``, ``pck_0_2``; the 2× crop beside, ``crop_2x``).
+  A hand not found counts its keypoints as wrong. FreiHAND and Panoptic also go through the
+  whole backend on a synthetic fisheye (*fisheye*: the photograph warped into a 190° KB
+  image, views, keypoints mapped back; :func:`fisheye_protocol`).
 * **detection recall** on the COCO-WholeBody hand boxes (``coco/test_coco_wholebody.json``,
   valid boxes only): a box is found when a predicted hand's box overlaps it at IoU ≥ 0.3
   (the predicted box is the keypoints' extent plus 10 %) or, for boxes under 32 px, when a
   predicted wrist or hand centre lies inside it; on the whole image and on half-overlapping
   128-px tiles upsampled 3× — COCO's hands are 11–30 px, below the palm detector's reach.
 * **Aria Gen2 fisheye clip** (``aria/data/gen2``): the four SLAM cameras' FISHEYE624 model is
-  refitted to KB4 (:func:`fit_kb4`) and the backend runs on the raw fisheye frames; its
-  hands are compared with the on-device hand tracker's 21 landmarks projected into the same
-  camera (a reference, not ground truth): matched hands, mean keypoint distance in pixels
-  and PCK@0.1 of the reference's box.
+  refitted to KB4 (:func:`fit_kb4`) and the backend runs in video mode (tracking, each
+  camera's frames in order) on the raw fisheye frames; its hands are compared with the
+  on-device hand tracker's 21 landmarks projected into the same camera (a reference, not
+  ground truth): matched hands, mean keypoint distance and PCK@0.1 of the reference's box.
+  A reference hand whose landmarks' centroid lies more than :data:`RIM_DEG` (70°) off the
+  camera's optical axis is a *rim* hand — beyond the field the views cover, on the lens rim —
+  counted in ``matched``/``pck_0_1`` and reported apart (``rim_hands``,
+  ``matched_without_rim``, ``pck_0_1_without_rim``).
+* **HOT3D clips** (``hot3d_clips/*.mp4``, 480×480, 5 s at 30 fps, no labels): each clip
+  through ``megovista detect``'s code path (:func:`~megovista_core.detect.run.run_detect`,
+  camera ``fisheye:130`` — the Aria RGB camera's field, downscaled): the fraction of frames
+  with at least one and with two wearer hands (in ``tracks.jsonl``, gap-filled hands
+  included; without them beside), wearer tracks per hand (side) per clip, the detector's
+  handedness changes along each wearer track (its per-frame labels, which the track's vote
+  overrides), keypoint jitter (the median over wearer keypoints of ``|p(f+1) − 2p(f) +
+  p(f−1)|``, px/frame², over three consecutive detected frames of one track), and ms per frame
+  (decode, detection, ownership and tracking; wall time, and CPU time of all threads beside)
+  with the load average; overlay sheets of the
+  first :data:`HOT3D_SHEETS` clips go to the output folder.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import os
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import cv2
 import numpy as np
@@ -45,6 +69,31 @@ from megovista_core.detect.mediapipe_backend import MediaPipeDetector, MediaPipe
 Array = NDArray[np.float64]
 MMPOSE = Path("hands/mmpose/tests/data")
 ARIA_GEN2 = Path("aria/data/gen2/aria_gen2_unit_test_sequence_with_bluetooth.vrs")
+HOT3D_CLIPS = Path("hot3d_clips")
+HOT3D_CAMERA = "fisheye:130"
+HOT3D_SHEETS = 2
+RIM_DEG = 70.0
+CROP_SCALE = 3.0
+
+# The must-reach column of issue 13: figure -> (comparison, value). The table and the test use it.
+# "detect stage, 40 s episode, 2 cores <= 60 s" is 25 ms per frame at 60 fps; measured here on
+# the HOT3D clips (480², the real-footage path, decode to tracks).
+TARGETS: dict[str, tuple[str, float]] = {
+    "aria_gen2.matched": (">=", 32),
+    "aria_gen2.pck_0_1": (">=", 0.60),
+    "freihand.pck_0_2": (">=", 0.85),
+    "panoptic.pck_0_2": (">=", 0.90),
+    "hot3d_clips.two_hands_fraction": (">=", 0.75),
+    "hot3d_clips.tracks_per_hand_max": ("<=", 2),
+    "hot3d_clips.ms_per_frame": ("<=", 25.0),
+}
+
+
+def mediapipe_params(**settings: Any) -> MediaPipeParams:
+    """:class:`MediaPipeParams` with those of ``settings`` the backend has (the backend's
+    settings change as it evolves; the report keeps running)."""
+    names = {f.name for f in dataclasses.fields(MediaPipeParams)}
+    return MediaPipeParams(**{k: v for k, v in settings.items() if k in names})
 
 
 @dataclass
@@ -87,8 +136,15 @@ def _closest(hands: list[ViewHand], gt: Labelled) -> ViewHand | None:
 
 
 def crop_protocol(items: list[Labelled], landmarker: Callable[[NDArray[np.uint8]], list[ViewHand]],
-                  scale: float = 2.0) -> dict[str, Any]:
-    """PCK@0.1 (and @0.2) with MediaPipe on a square crop of ``scale`` × the box around its centre."""
+                  scale: float = CROP_SCALE, size: int = 256) -> dict[str, Any]:
+    """PCK@0.1 and @0.2 with MediaPipe on a square crop of ``scale`` × the box around its centre.
+
+    Args:
+        items: the labelled hands.
+        landmarker: an ordinary-image landmarker (:class:`PerspectiveLandmarker`).
+        scale: the crop's side in units of the box's longer side.
+        size: the crop is resampled to this many pixels a side.
+    """
     correct = total = found = c2 = 0
     for gt in items:
         img = cv2.imread(str(gt.image))
@@ -96,7 +152,6 @@ def crop_protocol(items: list[Labelled], landmarker: Callable[[NDArray[np.uint8]
         c = np.array([x + w / 2, y + h / 2])
         s = scale * max(w, h)
         x0, y0 = c - s / 2
-        size = 256
         M = np.array([[size / s, 0, -x0 * size / s], [0, size / s, -y0 * size / s]])
         crop = cv2.warpAffine(img, M, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
         hands = landmarker(crop)
@@ -107,8 +162,58 @@ def crop_protocol(items: list[Labelled], landmarker: Callable[[NDArray[np.uint8]
         c2 += pck(None if best is None else best.uv, gt, 0.2)[0]
         correct += a
         total += b
-    return {"pck@0.1": correct / total if total else None, "pck@0.2": c2 / total if total else None,
-            "hands": len(items), "found": found, "keypoints": total}
+    return {"pck_0_1": correct / total if total else None, "pck_0_2": c2 / total if total else None,
+            "hands": len(items), "found": found, "keypoints": total, "crop_scale": scale}
+
+
+def pck_report(items: list[Labelled], landmarker: Callable[[NDArray[np.uint8]], list[ViewHand]]) -> dict[str, Any]:
+    """:func:`crop_protocol` on 3× crops (the figures), with the 2× crop's beside (``crop_2x``)."""
+    rep = crop_protocol(items, landmarker, CROP_SCALE)
+    rep["crop_2x"] = crop_protocol(items, landmarker, 2.0)
+    return rep
+
+
+# InterHand2.6M's 21 joints per hand: thumb tip, IP, MCP, CMC (thumb4..thumb1), the same from the
+# tip for index, middle, ring and little, then the wrist (20); right hand 0-20, left 21-41.
+_INTERHAND_FOR_OPENPOSE = np.array([20, 3, 2, 1, 0, 7, 6, 5, 4, 11, 10, 9, 8, 15, 14, 13, 12, 19, 18, 17, 16])
+
+
+def load_interhand(folder: Path, box_growth: float = 1.2) -> list[Labelled]:
+    """InterHand2.6M crops as labelled hands (OpenPose order), one per valid hand.
+
+    The 2D labels are the 3D world joints (``*_joint_3d.json``, mm) projected with each
+    image's camera (``*_camera.json``: ``camrot`` R, ``campos`` C, ``focal``, ``princpt``;
+    ``x_cam = R (X − C)``). A hand alone in its image keeps the annotation's box; each hand of an
+    interacting pair (whose annotation box spans both) gets its keypoints' box grown by
+    ``box_growth`` about its centre (the growth the single-hand boxes show over their keypoints).
+    """
+    d = json.loads((folder / "test_interhand2.6m_data.json").read_text())
+    cams = json.loads((folder / "test_interhand2.6m_camera.json").read_text())
+    joints = json.loads((folder / "test_interhand2.6m_joint_3d.json").read_text())
+    images = {im["id"]: im for im in d["images"]}
+    out: list[Labelled] = []
+    for a in d["annotations"]:
+        im = images[a["image_id"]]
+        cap, cam, fr = str(im["capture"]), str(im["camera"]), str(im["frame_idx"])
+        X = np.asarray(joints[cap][fr]["world_coord"], dtype=np.float64).reshape(42, 3)
+        R = np.asarray(cams[cap]["camrot"][cam], dtype=np.float64)
+        C = np.asarray(cams[cap]["campos"][cam], dtype=np.float64)
+        f = np.asarray(cams[cap]["focal"][cam], dtype=np.float64)
+        c = np.asarray(cams[cap]["princpt"][cam], dtype=np.float64)
+        Xc = (X - C) @ R.T
+        uv = f * Xc[:, :2] / Xc[:, 2:3] + c
+        valid = (np.asarray(a["joint_valid"], dtype=np.float64).reshape(42) > 0) & (Xc[:, 2] > 0)
+        hands = [(uv[k:k + 21][_INTERHAND_FOR_OPENPOSE], valid[k:k + 21][_INTERHAND_FOR_OPENPOSE])
+                 for k in (0, 21) if valid[k:k + 21].sum() >= 10]
+        for kp, ok in hands:
+            if len(hands) == 1:
+                box = np.asarray(a["bbox"], dtype=np.float64)
+            else:
+                lo, hi = kp[ok].min(0), kp[ok].max(0)
+                mid, half = (lo + hi) / 2, box_growth * (hi - lo) / 2
+                box = np.concatenate([mid - half, 2 * half])
+            out.append(Labelled(folder / im["file_name"], kp, ok, box))
+    return out
 
 
 def photo_to_fisheye(img: NDArray[np.uint8], model: KannalaBrandt, direction: Array,
@@ -151,7 +256,7 @@ def fisheye_protocol(items: list[Labelled], model: KannalaBrandt, params: MediaP
         for d in directions:
             fish, carry = photo_to_fisheye(img, model, np.asarray(d, float), fov_deg)
             with MediaPipeDetector(model, params) as det:
-                hands = det.detect(fish)
+                hands = det.detect(fish, 0, 0)
             kp_f = carry(gt.keypoints)
             corners = carry(np.array([[gt.box[0], gt.box[1]], [gt.box[0] + gt.box[2], gt.box[1] + gt.box[3]],
                                       [gt.box[0], gt.box[1] + gt.box[3]], [gt.box[0] + gt.box[2], gt.box[1]]]))
@@ -162,7 +267,7 @@ def fisheye_protocol(items: list[Labelled], model: KannalaBrandt, params: MediaP
             a, b = pck(None if best is None else best.uv, gt_f)
             correct += a
             total += b
-    return {"pck@0.1": correct / total if total else None, "views": len(items) * len(directions),
+    return {"pck_0_1": correct / total if total else None, "views": len(items) * len(directions),
             "found": found, "keypoints": total, "fov_deg": fov_deg,
             "directions": [list(map(float, d)) for d in directions]}
 
@@ -201,7 +306,7 @@ def coco_recall(folder: Path) -> dict[str, Any]:
                 x, y, w, h = a[f"{s}hand_box"]
                 boxes.setdefault(a["image_id"], []).append(np.array([x, y, x + w, y + h]))
     res: dict[str, Any] = {"boxes": sum(len(v) for v in boxes.values())}
-    with PerspectiveLandmarker(MediaPipeParams(min_detection_confidence=0.3), max_hands=8) as lm:
+    with PerspectiveLandmarker(mediapipe_params(min_detection_confidence=0.3), max_hands=8) as lm:
         for mode in ("full", "tiles128_zoom3"):
             tp = npred = 0
             for iid, bs in boxes.items():
@@ -291,12 +396,15 @@ ARIA_LAYOUT = ViewLayout(directions_deg=((0.0, 0.0), (-45.0, 35.0), (45.0, 35.0)
 
 def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-front-right",
                                                         "slam-side-left", "slam-side-right"),
-              layout: ViewLayout = ARIA_LAYOUT, clahe: bool = False) -> dict[str, Any]:
+              layout: ViewLayout = ARIA_LAYOUT, clahe: bool = False, static_image_mode: bool = False,
+              rim_deg: float = RIM_DEG) -> dict[str, Any]:
     """The backend on Aria Gen2 SLAM fisheye frames against the on-device hand tracker.
 
-    The SLAM cameras look forward and sideways rather than down: ``ARIA_LAYOUT`` adds a view
-    straight down to the default three (a six-view layout covering the whole field and
-    CLAHE on these dim frames were tried and found no more hands)."""
+    Video mode by default (``static_image_mode=False``: each camera's frames in order through
+    one detector). The SLAM cameras look forward and sideways rather than down:
+    ``ARIA_LAYOUT`` adds a view straight down to the default three (where the backend still
+    takes a layout). A reference hand whose landmark centroid lies more than ``rim_deg`` off
+    the camera's axis is a rim hand (see the module docstring)."""
     from projectaria_tools.core import data_provider
     from projectaria_tools.core.stream_id import StreamId
 
@@ -307,10 +415,14 @@ def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-fr
     hand_ts = np.array([p.get_hand_pose_data_by_index(hand_sid, i).tracking_timestamp.total_seconds() * 1e9
                         for i in range(n_hand)])
     out: dict[str, Any] = {"cameras": {}}
-    tot_ref = tot_found = 0
     dists: list[float] = []
-    pck_c = pck_n = 0
     times: list[float] = []
+    rim_angles: list[float] = []
+    # Counters over all reference hands and over those off the rim.
+    tot = {"ref": 0, "found": 0, "pck_c": 0, "pck_n": 0}
+    core = {"ref": 0, "found": 0, "pck_c": 0, "pck_n": 0}
+    params = mediapipe_params(layout=layout, static_image_mode=static_image_mode, clahe=clahe,
+                              min_detection_confidence=0.3)
     for cam in cameras:
         cc = dc.get_camera_calib(cam)
         W, H = (int(v) for v in cc.get_image_size())
@@ -323,15 +435,14 @@ def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-fr
         T_dc = cc.get_transform_device_camera().to_matrix()
         T_cd = np.linalg.inv(T_dc)
         sid = p.get_stream_id_from_label(cam)
-        cam_ref = cam_found = 0
-        with MediaPipeDetector(model, MediaPipeParams(layout=layout, static_image_mode=True, clahe=clahe,
-                                                      min_detection_confidence=0.3)) as det:
+        cam_ref = cam_found = cam_rim = 0
+        with MediaPipeDetector(model, params) as det:
             for i in range(p.get_num_data(sid)):
                 img, rec = p.get_image_data_by_index(sid, i)
                 frame = img.to_numpy_array()
                 t_ns = rec.capture_timestamp_ns
                 t0 = time.perf_counter()
-                hands = det.detect(frame)
+                hands = det.detect(frame, int(t_ns), i)
                 times.append(time.perf_counter() - t0)
                 k = int(np.argmin(np.abs(hand_ts - t_ns)))
                 if abs(hand_ts[k] - t_ns) > 20e6:
@@ -350,7 +461,13 @@ def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-fr
                     ref = _aria_to_openpose(uv)
                     okr = _aria_to_openpose(ok[:, None].astype(float))[:, 0] > 0.5
                     okr[1] = False  # Aria has no thumb CMC (its palm centre stands in): not compared
+                    centre = Xc.mean(0)
+                    off_axis = float(np.degrees(np.arccos(np.clip(centre[2] / np.linalg.norm(centre), -1, 1))))
+                    rim = off_axis > rim_deg
                     cam_ref += 1
+                    cam_rim += rim
+                    if rim:
+                        rim_angles.append(round(off_axis, 1))
                     box = np.concatenate([ref[okr].min(0), ref[okr].max(0)])
                     size = float(max(box[2] - box[0], box[3] - box[1]))
                     best = None
@@ -358,20 +475,30 @@ def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-fr
                         dd = float(np.linalg.norm(h.keypoints[:, :2] - ref, axis=1)[okr].mean())
                         if best is None or dd < best[0]:
                             best = (dd, h)
-                    if best is not None and best[0] < 0.5 * size:
+                    matched = best is not None and best[0] < 0.5 * size
+                    correct = 0
+                    if matched:
                         cam_found += 1
                         dists.append(best[0])
                         dd = np.linalg.norm(best[1].keypoints[:, :2] - ref, axis=1)[okr]
-                        pck_c += int((dd <= 0.1 * size).sum())
-                    pck_n += int(okr.sum())
-        out["cameras"][cam] = {"kb4_fit_rms_px": rms, "reference_hands": cam_ref, "matched": cam_found}
-        tot_ref += cam_ref
-        tot_found += cam_found
-    out.update({"reference_hands": tot_ref, "matched": tot_found,
-                "recall_vs_device_tracker": tot_found / tot_ref if tot_ref else None,
+                        correct = int((dd <= 0.1 * size).sum())
+                    for c in (tot, core) if not rim else (tot,):
+                        c["ref"] += 1
+                        c["found"] += matched
+                        c["pck_c"] += correct
+                        c["pck_n"] += int(okr.sum())
+        out["cameras"][cam] = {"kb4_fit_rms_px": rms, "reference_hands": cam_ref, "matched": cam_found,
+                               "rim_hands": cam_rim}
+    out.update({"reference_hands": tot["ref"], "matched": tot["found"],
+                "recall_vs_device_tracker": tot["found"] / tot["ref"] if tot["ref"] else None,
+                "pck_0_1": tot["pck_c"] / tot["pck_n"] if tot["pck_n"] else None,
+                "rim_hands": tot["ref"] - core["ref"], "rim_angles_deg": sorted(rim_angles),
+                "rim_rule": f"reference landmarks' centroid more than {rim_deg:g} deg off the camera axis",
+                "reference_hands_without_rim": core["ref"], "matched_without_rim": core["found"],
+                "pck_0_1_without_rim": core["pck_c"] / core["pck_n"] if core["pck_n"] else None,
                 "mean_keypoint_distance_px": float(np.mean(dists)) if dists else None,
-                "pck@0.1_vs_device_tracker": pck_c / pck_n if pck_n else None,
-                "ms_per_frame_static": float(np.mean(times) * 1e3) if times else None,
+                "ms_per_frame": float(np.mean(times) * 1e3) if times else None,
+                "frames": len(times), "mode": "photo" if static_image_mode else "video",
                 "views": len(layout.directions_deg), "clahe": clahe,
                 "note": "the on-device tracker is a reference, not ground truth"})
     return out
@@ -389,48 +516,270 @@ def _aria_to_openpose(a: Array) -> Array:
     return np.asarray(a)[_ARIA_FOR_OPENPOSE]
 
 
-def run_all(root: Path) -> dict[str, Any]:
-    """Every measurement that the data present allows (a missing folder is reported, not fatal)."""
-    root = Path(root)
-    out: dict[str, Any] = {}
-    mm = root / MMPOSE
-    if mm.is_dir():
-        from megovista_core.sim.rig_model import make_device
-
-        fish = make_device(0, 800, 800, ("mid", "left", "right"), True).calibration.mid.model
-        with PerspectiveLandmarker(MediaPipeParams(min_detection_confidence=0.3), max_hands=2) as lm:
-            for name, sub, js in (("freihand", "freihand", "test_freihand.json"),
-                                  ("panoptic", "panoptic", "test_panoptic.json")):
-                items = load_coco_hands(mm / sub, js)
-                out[name] = {"crop": crop_protocol(items, lm)}
-                out[name]["fisheye"] = fisheye_protocol(
-                    items, fish, MediaPipeParams(static_image_mode=True, min_detection_confidence=0.3),
-                    [(0.0, 0.3, 1.0), (-0.6, 0.5, 0.8)], 60.0)
-        out["coco_wholebody"] = coco_recall(mm / "coco")
-    else:
-        out["hands"] = f"absent: {mm}"
-    vrs = root / ARIA_GEN2
-    out["aria_gen2"] = aria_eval(vrs) if vrs.is_file() else f"absent: {vrs}"
+# --------------------------------------------------------------------------- HOT3D clips
+def _raw_labels(run: Any) -> list[list[tuple[int, str]]]:
+    """Per frame, (track, the detector's own handedness) of each detected (not filled) hand."""
+    out = []
+    for raw, fr in zip(run.raw, run.result.frames):
+        labels = []
+        for h in fr.hands:
+            if h.filled:
+                continue
+            src = next((r for r in raw.hands if np.array_equal(r.keypoints, h.keypoints)), None)
+            if src is not None:
+                labels.append((h.track, src.handedness))
+        out.append(labels)
     return out
+
+
+def clip_figures(run: Any) -> dict[str, Any]:
+    """The HOT3D figures of one clip's :class:`~megovista_core.detect.run.DetectRun`."""
+    frames = run.result.frames
+    wearer = [[h for h in fr.hands if h.owner == "wearer"] for fr in frames]
+    detected = [[h for h in hs if not h.filled] for hs in wearer]
+    sides = {s: sorted({h.track for hs in wearer for h in hs if h.handedness == s}) for s in ("left", "right")}
+    tracks = sorted({h.track for hs in wearer for h in hs})
+    # The detector's per-frame handedness along each wearer track.
+    seq: dict[int, list[str]] = {t: [] for t in tracks}
+    for labels in _raw_labels(run):
+        for t, side in labels:
+            if t in seq:
+                seq[t].append(side)
+    changes = [sum(a != b for a, b in zip(v, v[1:])) for v in seq.values() if v]
+    # Second differences of each wearer track's keypoints over three consecutive detected frames.
+    by_track: dict[int, dict[int, Array]] = {}
+    for f, hs in enumerate(detected):
+        for h in hs:
+            by_track.setdefault(h.track, {})[f] = h.keypoints[:, :2]
+    acc: list[Array] = []
+    for pts in by_track.values():
+        for f, p in pts.items():
+            if f - 1 in pts and f + 1 in pts:
+                acc.append(np.linalg.norm(pts[f + 1] - 2 * p + pts[f - 1], axis=1))
+    n = len(frames)
+    return {"frames": n,
+            "one_hand_frames": sum(len(hs) >= 1 for hs in wearer),
+            "two_hands_frames": sum(len(hs) >= 2 for hs in wearer),
+            "one_hand_frames_detected": sum(len(hs) >= 1 for hs in detected),
+            "two_hands_frames_detected": sum(len(hs) >= 2 for hs in detected),
+            "wearer_tracks": len(tracks), "tracks_per_side": {s: len(v) for s, v in sides.items()},
+            "other_hands": sum(h.owner == "other" for fr in frames for h in fr.hands),
+            "handedness_changes": changes,
+            "jitter": np.concatenate(acc) if acc else np.zeros(0),
+            "wall_s": run.summary["wall_s"], "detect_ms_per_frame": run.summary["detect_ms_per_frame"],
+            "cpu_ms_per_frame": run.summary["cpu_ms_per_frame"]}
+
+
+def hot3d_eval(folder: Path, out: Path, camera: str = HOT3D_CAMERA, sheets: int = HOT3D_SHEETS,
+               max_clips: int | None = None) -> dict[str, Any]:
+    """The HOT3D clips through ``megovista detect``'s code path (see the module docstring).
+
+    Args:
+        folder: ``hot3d_clips`` (``clip-*.mp4``).
+        out: each clip's ``tracks.jsonl``/``detect.json`` go to ``out/{clip}/``, the overlay
+            sheets of the first ``sheets`` clips to ``out/{clip}/overlays.jpg``.
+        camera: the clips' camera model (``megovista detect --camera``).
+        max_clips: the first this many clips only (None: all).
+    """
+    from megovista_core.detect.run import DetectRunParams, run_detect
+
+    clips = sorted(folder.glob("clip-*.mp4"))[:max_clips]
+    load0 = os.getloadavg()
+    per: dict[str, Any] = {}
+    figs = []
+    for k, clip in enumerate(clips):
+        run = run_detect(clip, out / clip.stem, DetectRunParams(camera=camera, with_sheet=k < sheets))
+        f = clip_figures(run)
+        figs.append(f)
+        per[clip.stem] = {"frames": f["frames"], "one_hand_frames": f["one_hand_frames"],
+                          "two_hands_frames": f["two_hands_frames"], "wearer_tracks": f["wearer_tracks"],
+                          "tracks_per_side": f["tracks_per_side"], "other_hands": f["other_hands"],
+                          "ms_per_frame": run.summary["ms_per_frame"]}
+    if not figs:
+        return {"absent": f"no clip-*.mp4 in {folder}"}
+    frames = sum(f["frames"] for f in figs)
+    per_hand = [n for f in figs for n in f["tracks_per_side"].values() if n > 0]
+    changes = [c for f in figs for c in f["handedness_changes"]]
+    jitter = np.concatenate([f["jitter"] for f in figs])
+    wall = sum(f["wall_s"] for f in figs)
+    return {
+        "clips": len(figs), "frames": frames, "camera": camera,
+        "one_hand_fraction": sum(f["one_hand_frames"] for f in figs) / frames,
+        "two_hands_fraction": sum(f["two_hands_frames"] for f in figs) / frames,
+        "one_hand_fraction_detected": sum(f["one_hand_frames_detected"] for f in figs) / frames,
+        "two_hands_fraction_detected": sum(f["two_hands_frames_detected"] for f in figs) / frames,
+        "tracks_per_hand_mean": float(np.mean(per_hand)) if per_hand else None,
+        "tracks_per_hand_max": int(max(per_hand)) if per_hand else None,
+        "wearer_tracks_per_clip_mean": float(np.mean([f["wearer_tracks"] for f in figs])),
+        "handedness_changes_per_track": float(np.mean(changes)) if changes else None,
+        "jitter_px_per_frame2": float(np.median(jitter)) if len(jitter) else None,
+        "ms_per_frame": 1e3 * wall / frames,
+        "detect_ms_per_frame": float(np.average([f["detect_ms_per_frame"] for f in figs],
+                                                weights=[f["frames"] for f in figs])),
+        "cpu_ms_per_frame": float(np.average([f["cpu_ms_per_frame"] for f in figs],
+                                             weights=[f["frames"] for f in figs])),
+        "load_average": {"start": [round(x, 2) for x in load0], "end": [round(x, 2) for x in os.getloadavg()]},
+        "cpus": os.cpu_count(),
+        "sheets": [str(out / c.stem / "overlays.jpg") for c in clips[:sheets]],
+        "per_clip": per,
+        "rules": "wearer hands of tracks.jsonl (filled included; *_detected without); tracks per hand: "
+                 "distinct wearer tracks per side per clip, over (clip, side) pairs with any; handedness "
+                 "changes: the detector's per-frame label along each wearer track; jitter over three "
+                 "consecutive detected frames of one track",
+    }
+
+
+# --------------------------------------------------------------------------- the report
+def _absent(path: Path) -> dict[str, str]:
+    return {"absent": str(path)}
+
+
+def run_all(root: Path, out: Path | None = None, hot3d_max_clips: int | None = None) -> dict[str, Any]:
+    """Every measurement that the data present allows (a missing folder is reported, not fatal).
+
+    Args:
+        root: the shared real-data folder.
+        out: where the HOT3D clips' outputs and overlay sheets go (None: a temporary folder,
+            removed afterwards).
+        hot3d_max_clips: the first this many HOT3D clips (None: all).
+    """
+    root = Path(root)
+    out_ctx = tempfile.TemporaryDirectory() if out is None else None
+    out_dir = Path(out_ctx.name) if out_ctx is not None else Path(out)
+    rep: dict[str, Any] = {"environment": {"cpus": os.cpu_count(), "load_average_start": list(os.getloadavg())}}
+    t0 = time.perf_counter()
+    try:
+        mm = root / MMPOSE
+        sets = (("freihand", "freihand", "test_freihand.json"), ("panoptic", "panoptic", "test_panoptic.json"),
+                ("onehand10k", "onehand10k", "test_onehand10k.json"), ("interhand", "interhand2.6m", None))
+        with PerspectiveLandmarker(mediapipe_params(min_detection_confidence=0.3), max_hands=2) as lm:
+            for name, sub, js in sets:
+                folder = mm / sub
+                if not folder.is_dir():
+                    rep[name] = _absent(folder)
+                    continue
+                items = load_coco_hands(folder, js) if js else load_interhand(folder)
+                rep[name] = pck_report(items, lm)
+        if (mm / "freihand").is_dir() or (mm / "panoptic").is_dir():
+            from megovista_core.sim.rig_model import make_device
+
+            fish = make_device(0, 800, 800, ("mid", "left", "right"), True).calibration.mid.model
+            for name, sub, js in sets[:2]:
+                if (mm / sub).is_dir():
+                    rep[name]["fisheye"] = fisheye_protocol(
+                        load_coco_hands(mm / sub, js), fish,
+                        mediapipe_params(static_image_mode=True, min_detection_confidence=0.3),
+                        [(0.0, 0.3, 1.0), (-0.6, 0.5, 0.8)], 60.0)
+        rep["coco_wholebody"] = coco_recall(mm / "coco") if (mm / "coco").is_dir() else _absent(mm / "coco")
+        vrs = root / ARIA_GEN2
+        try:
+            import projectaria_tools  # noqa: F401  (the Aria clip's reader)
+        except ImportError:
+            rep["aria_gen2"] = {"absent": "projectaria_tools is not installed"}
+        else:
+            rep["aria_gen2"] = aria_eval(vrs) if vrs.is_file() else _absent(vrs)
+        clips = root / HOT3D_CLIPS
+        rep["hot3d_clips"] = (hot3d_eval(clips, out_dir / "hot3d_clips", max_clips=hot3d_max_clips)
+                              if clips.is_dir() else _absent(clips))
+    finally:
+        if out_ctx is not None:
+            out_ctx.cleanup()
+            if isinstance(rep.get("hot3d_clips"), dict):
+                rep["hot3d_clips"]["sheets"] = []
+    rep["environment"].update({"load_average_end": list(os.getloadavg()), "wall_s": time.perf_counter() - t0})
+    rep["targets"] = check_targets(rep)
+    return rep
+
+
+def figure(report: Mapping[str, Any], name: str) -> Any:
+    """A figure by its dotted name (``aria_gen2.matched``); None when it (or its folder) is absent."""
+    node: Any = report
+    for part in name.split("."):
+        if not isinstance(node, Mapping) or part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+def check_targets(report: Mapping[str, Any], targets: Mapping[str, tuple[str, float]] = TARGETS) -> dict[str, Any]:
+    """Each target's value and whether it is met (``passed`` None where the figure is absent)."""
+    out = {}
+    for name, (op, target) in targets.items():
+        v = figure(report, name)
+        ok = None if v is None else (v >= target if op == ">=" else v <= target)
+        out[name] = {"value": v, "op": op, "target": target, "passed": ok}
+    return out
+
+
+# Figures of the printed table, in order (the targets' among them).
+TABLE_FIGURES = ("aria_gen2.matched", "aria_gen2.reference_hands", "aria_gen2.pck_0_1", "aria_gen2.rim_hands",
+                 "aria_gen2.matched_without_rim", "aria_gen2.pck_0_1_without_rim", "aria_gen2.ms_per_frame",
+                 "freihand.pck_0_1", "freihand.pck_0_2", "panoptic.pck_0_1", "panoptic.pck_0_2",
+                 "onehand10k.pck_0_1", "onehand10k.pck_0_2", "interhand.pck_0_1", "interhand.pck_0_2",
+                 "freihand.crop_2x.pck_0_2", "panoptic.crop_2x.pck_0_2",
+                 "hot3d_clips.one_hand_fraction", "hot3d_clips.two_hands_fraction",
+                 "hot3d_clips.two_hands_fraction_detected", "hot3d_clips.tracks_per_hand_mean",
+                 "hot3d_clips.tracks_per_hand_max", "hot3d_clips.handedness_changes_per_track",
+                 "hot3d_clips.jitter_px_per_frame2", "hot3d_clips.ms_per_frame", "hot3d_clips.cpu_ms_per_frame")
+
+
+def format_table(report: Mapping[str, Any]) -> str:
+    """The report as a Markdown table: figure, value, must-reach target, met."""
+    def fmt(v: Any) -> str:
+        if v is None:
+            return "absent"
+        if isinstance(v, float):
+            return f"{v:.3f}" if abs(v) < 10 else f"{v:.1f}"
+        return str(v)
+
+    rows = ["| figure | value | must reach | met |", "|---|---|---|---|"]
+    names = list(TABLE_FIGURES) + [n for n in TARGETS if n not in TABLE_FIGURES]
+    for name in names:
+        v = figure(report, name)
+        if name in TARGETS:
+            op, t = TARGETS[name]
+            met = "–" if v is None else ("yes" if (v >= t if op == ">=" else v <= t) else "**no**")
+            target = f"{op} {t:g}"
+        else:
+            target, met = "", ""
+        rows.append(f"| {name} | {fmt(v)} | {target} | {met} |")
+    env = report.get("environment", {})
+    l0 = figure(report, "hot3d_clips.load_average.start")
+    l1 = figure(report, "hot3d_clips.load_average.end")
+    rows.append("")
+    rows.append(f"{env.get('cpus')} CPUs; load average (1, 5, 15 min) {l0} at the HOT3D start, {l1} at its end; "
+                f"report {env.get('wall_s', 0):.0f} s")
+    return "\n".join(rows)
+
+
+def run_report(root: Path, out: Path, json_path: Path | None = None) -> dict[str, Any]:
+    """``megovista bench --real``: :func:`run_all` into ``out``, the JSON to ``json_path`` (or
+    ``out/realdata.json``) and the table to ``out/realdata.md``; prints the table."""
+    out.mkdir(parents=True, exist_ok=True)
+    rep = run_all(root, out)
+    text = json.dumps(rep, indent=2, default=float)
+    (Path(json_path) if json_path else out / "realdata.json").write_text(text + "\n")
+    table = format_table(rep)
+    (out / "realdata.md").write_text(table + "\n")
+    print(table)
+    return rep
 
 
 def main() -> None:  # pragma: no cover
     import argparse
 
-    ap = argparse.ArgumentParser(description="MediaPipe backend on the shared real hand data")
+    ap = argparse.ArgumentParser(description="the front end on the shared real hand data")
     ap.add_argument("root", help="the shared realdata folder (../shared/realdata)")
     ap.add_argument("--json", help="also write the report here")
+    ap.add_argument("--out", default="bench/realdata", help="HOT3D outputs and overlay sheets go here")
     a = ap.parse_args()
-    rep = run_all(Path(a.root))
-    text = json.dumps(rep, indent=2, default=float)
-    if a.json:
-        Path(a.json).write_text(text + "\n")
-    print(text)
+    run_report(Path(a.root), Path(a.out), Path(a.json) if a.json else None)
 
 
 if __name__ == "__main__":  # pragma: no cover
     main()
 
 
-__all__ = ["Labelled", "aria_eval", "coco_recall", "crop_protocol", "fisheye_protocol", "fit_kb4",
-           "load_coco_hands", "pck", "photo_to_fisheye", "run_all"]
+__all__ = ["Labelled", "TARGETS", "aria_eval", "check_targets", "clip_figures", "coco_recall", "crop_protocol",
+           "figure", "fisheye_protocol", "fit_kb4", "format_table", "hot3d_eval", "load_coco_hands",
+           "load_interhand", "pck", "pck_report", "photo_to_fisheye", "run_all", "run_report"]

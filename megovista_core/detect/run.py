@@ -15,7 +15,8 @@ The same code path as the detect stage (:mod:`~megovista_core.detect.stage`):
 It writes ``OUT/hands/tracks.jsonl`` (DESIGN 4.4, the stage's writer), ``OUT/overlays.jpg``
 (a picture sheet of about evenly spaced frames with the tracked skeletons,
 :mod:`~megovista_core.detect.overlay`) and ``OUT/detect.json`` (what was run and the
-summary: frames, hands, tracks, ms per frame).
+summary: frames, hands, tracks, ms per frame of wall time — decoding, detection, ownership
+and tracking — and of CPU time, all threads).
 """
 
 from __future__ import annotations
@@ -201,7 +202,7 @@ def run_detect(input_path: str | Path, out: str | Path, params: DetectRunParams 
     out = Path(out)
     user = {k: Path(v) for k, v in (user or {}).items() if v is not None}
     kind = input_kind(path)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     if kind == "recording":
         from megovista_core.recording.reader import Recording
 
@@ -241,10 +242,11 @@ def run_detect(input_path: str | Path, out: str | Path, params: DetectRunParams 
         raise InputError(f"{path}: no frames to detect in", topic=str(path))
     progress(0.9, "ownership and tracking")
     result, summary = track_frames(raw, model, fps, params.detect.frontend, facts)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     (out / TRACKS_PATH).parent.mkdir(parents=True, exist_ok=True)
     write_frames(out / TRACKS_PATH, result.frames, with_tracking=True)
-    summary.update({"ms_per_frame": round(1e3 * wall / len(raw), 2), "wall_s": round(wall, 3)})
+    summary.update({"ms_per_frame": round(1e3 * wall / len(raw), 2), "wall_s": round(wall, 3),
+                    "cpu_ms_per_frame": round(1e3 * cpu / len(raw), 2)})
     files = [TRACKS_PATH, SUMMARY_PATH]
     if params.with_sheet:
         img = sheet.sheet(result.frames)

@@ -1,5 +1,6 @@
-"""The mediapipe backend on real hands: photographs (FreiHAND, Panoptic) and a real head-worn
-fisheye clip (Aria Gen2). Reads ../shared/realdata; skipped when it is absent."""
+"""The mediapipe backend on real hands: photographs (FreiHAND, Panoptic, InterHand2.6M), a real
+head-worn fisheye clip (Aria Gen2), the HOT3D clips; and the whole real-data report against
+issue 13's must-reach targets. Reads ../shared/realdata; skipped when it is absent."""
 
 from __future__ import annotations
 
@@ -29,8 +30,8 @@ def test_freihand_keypoints_and_handedness(landmarker) -> None:
     from benchmarks.realdata import crop_protocol, load_coco_hands
 
     items = load_coco_hands(MM / "freihand", "test_freihand.json")
-    r = crop_protocol(items, landmarker)
-    assert r["found"] >= 7 and r["pck@0.1"] >= 0.5 and r["pck@0.2"] >= 0.8, r
+    r = crop_protocol(items, landmarker, scale=2.0)
+    assert r["found"] >= 7 and r["pck_0_1"] >= 0.5 and r["pck_0_2"] >= 0.8, r
     # FreiHAND shows right hands: the selfie-convention label must come out swapped.
     import cv2
 
@@ -41,8 +42,8 @@ def test_freihand_keypoints_and_handedness(landmarker) -> None:
 def test_panoptic_keypoints(landmarker) -> None:
     from benchmarks.realdata import crop_protocol, load_coco_hands
 
-    r = crop_protocol(load_coco_hands(MM / "panoptic", "test_panoptic.json"), landmarker)
-    assert r["found"] >= 3 and r["pck@0.1"] >= 0.4, r
+    r = crop_protocol(load_coco_hands(MM / "panoptic", "test_panoptic.json"), landmarker, scale=2.0)
+    assert r["found"] >= 3 and r["pck_0_1"] >= 0.4, r
 
 
 def test_backend_through_a_fisheye_on_real_photos(mid_camera) -> None:
@@ -55,7 +56,7 @@ def test_backend_through_a_fisheye_on_real_photos(mid_camera) -> None:
     items = load_coco_hands(MM / "freihand", "test_freihand.json")[:4]
     r = fisheye_protocol(items, mid_camera, MediaPipeParams(static_image_mode=True, min_detection_confidence=0.3),
                          [(0.0, 0.3, 1.0), (-0.6, 0.5, 0.8)], 60.0)
-    assert r["found"] >= 4 and r["pck@0.1"] >= 0.35, r    # measured: 5 of 8 views, 0.42
+    assert r["found"] >= 4 and r["pck_0_1"] >= 0.35, r    # measured: 5 of 8 views, 0.42
 
 
 def test_aria_fisheye_clip_against_the_device_tracker() -> None:
@@ -69,3 +70,50 @@ def test_aria_fisheye_clip_against_the_device_tracker() -> None:
         assert cam["kb4_fit_rms_px"] < 1.0          # FISHEYE624 refitted to KB4
     assert r["reference_hands"] >= 20
     assert r["matched"] >= 12 and r["mean_keypoint_distance_px"] < 15.0, r
+
+
+def test_interhand_labels_are_the_projected_3d_joints_in_openpose_order() -> None:
+    if not (MM / "interhand2.6m").is_dir():
+        pytest.skip(f"InterHand2.6M crops absent ({MM / 'interhand2.6m'})")
+    import numpy as np
+
+    from benchmarks.realdata import load_interhand
+
+    items = load_interhand(MM / "interhand2.6m")
+    assert len(items) == 6                               # two interacting pairs and two single hands
+    for it in items:
+        kp = it.keypoints[it.valid]
+        x, y, w, h = it.box
+        inside = (kp[:, 0] >= x - 2) & (kp[:, 0] <= x + w + 2) & (kp[:, 1] >= y - 2) & (kp[:, 1] <= y + h + 2)
+        assert inside.all() and it.valid.sum() >= 20
+        # OpenPose order: the thumb's CMC and the four MCPs lie nearer the wrist than the fingertips.
+        d = np.linalg.norm(it.keypoints - it.keypoints[0], axis=1)
+        assert d[[1, 5, 9, 13, 17]].mean() < d[[4, 8, 12, 16, 20]].mean()
+
+
+# Folders the must-reach targets read.
+TARGET_FOLDERS = (MM / "freihand", MM / "panoptic", VRS, ROOT / "hot3d_clips")
+
+
+def test_real_report_reaches_the_issue_13_targets(tmp_path: Path) -> None:
+    """The whole ``megovista bench --real`` report; every figure of :data:`TARGETS` must be met
+    (issue 13's must-reach column)."""
+    missing = [str(p) for p in TARGET_FOLDERS if not p.exists()]
+    if missing:
+        pytest.skip(f"real data absent: {', '.join(missing)}")
+    pytest.importorskip("projectaria_tools")
+    from benchmarks.realdata import TARGETS, figure, format_table, run_all
+
+    rep = run_all(ROOT, tmp_path)
+    named = ("aria_gen2.matched", "aria_gen2.reference_hands", "aria_gen2.pck_0_1", "aria_gen2.rim_hands",
+             "freihand.pck_0_1", "freihand.pck_0_2", "panoptic.pck_0_1", "panoptic.pck_0_2", "onehand10k.pck_0_2",
+             "interhand.pck_0_2", "hot3d_clips.one_hand_fraction", "hot3d_clips.two_hands_fraction",
+             "hot3d_clips.tracks_per_hand_max", "hot3d_clips.tracks_per_hand_mean",
+             "hot3d_clips.handedness_changes_per_track", "hot3d_clips.jitter_px_per_frame2",
+             "hot3d_clips.ms_per_frame", "aria_gen2.ms_per_frame")
+    assert [n for n in named if figure(rep, n) is None] == [], format_table(rep)
+    assert len(rep["hot3d_clips"]["sheets"]) == 2 and all(Path(p).is_file() for p in rep["hot3d_clips"]["sheets"])
+    assert set(rep["targets"]) == set(TARGETS)
+    failed = [f"{n} = {t['value']} (must be {t['op']} {t['target']:g})" for n, t in rep["targets"].items()
+              if t["passed"] is not True]
+    assert not failed, "\n".join(failed) + "\n" + format_table(rep)
