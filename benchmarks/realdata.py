@@ -397,14 +397,19 @@ ARIA_LAYOUT = ViewLayout(directions_deg=((0.0, 0.0), (-45.0, 35.0), (45.0, 35.0)
 def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-front-right",
                                                         "slam-side-left", "slam-side-right"),
               layout: ViewLayout = ARIA_LAYOUT, clahe: bool = False, static_image_mode: bool = False,
-              rim_deg: float = RIM_DEG) -> dict[str, Any]:
+              rim_deg: float = RIM_DEG, sheet: Path | None = None) -> dict[str, Any]:
     """The backend on Aria Gen2 SLAM fisheye frames against the on-device hand tracker.
 
     Video mode by default (``static_image_mode=False``: each camera's frames in order through
     one detector). The SLAM cameras look forward and sideways rather than down:
     ``ARIA_LAYOUT`` adds a view straight down to the default three (where the backend still
     takes a layout). A reference hand whose landmark centroid lies more than ``rim_deg`` off
-    the camera's axis is a rim hand (see the module docstring)."""
+    the camera's axis is a rim hand (see the module docstring). With ``sheet``, an overlay
+    sheet of each camera's first, middle and last frames goes there: the detections in the
+    wearer's colours, the device tracker's hands (``ref``) in grey with thin lines."""
+    from megovista_core.detect.detections import HandDetection
+    from megovista_core.detect.overlay import COLOURS, UNOWNED, contact_sheet, draw_hands, write_sheet
+
     from projectaria_tools.core import data_provider
     from projectaria_tools.core.stream_id import StreamId
 
@@ -423,6 +428,7 @@ def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-fr
     core = {"ref": 0, "found": 0, "pck_c": 0, "pck_n": 0}
     params = mediapipe_params(layout=layout, static_image_mode=static_image_mode, clahe=clahe,
                               min_detection_confidence=0.3)
+    tiles: list[tuple[str, NDArray[np.uint8]]] = []
     for cam in cameras:
         cc = dc.get_camera_calib(cam)
         W, H = (int(v) for v in cc.get_image_size())
@@ -436,8 +442,9 @@ def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-fr
         T_cd = np.linalg.inv(T_dc)
         sid = p.get_stream_id_from_label(cam)
         cam_ref = cam_found = cam_rim = 0
+        n_frames = p.get_num_data(sid)
         with MediaPipeDetector(model, params) as det:
-            for i in range(p.get_num_data(sid)):
+            for i in range(n_frames):
                 img, rec = p.get_image_data_by_index(sid, i)
                 frame = img.to_numpy_array()
                 t_ns = rec.capture_timestamp_ns
@@ -448,6 +455,7 @@ def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-fr
                 if abs(hand_ts[k] - t_ns) > 20e6:
                     continue
                 hp = p.get_hand_pose_data_by_index(hand_sid, k)
+                drawn: list[HandDetection] = [h.copy(owner="wearer") for h in hands]
                 for side in ("left", "right"):
                     hand = getattr(hp, f"{side}_hand")
                     if hand is None:
@@ -461,6 +469,8 @@ def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-fr
                     ref = _aria_to_openpose(uv)
                     okr = _aria_to_openpose(ok[:, None].astype(float))[:, 0] > 0.5
                     okr[1] = False  # Aria has no thumb CMC (its palm centre stands in): not compared
+                    drawn.append(HandDetection(np.zeros(4), 1.0, side, np.concatenate([ref, okr[:, None]], 1),
+                                               filled=True))
                     centre = Xc.mean(0)
                     off_axis = float(np.degrees(np.arccos(np.clip(centre[2] / np.linalg.norm(centre), -1, 1))))
                     rim = off_axis > rim_deg
@@ -487,8 +497,18 @@ def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-fr
                         c["found"] += matched
                         c["pck_c"] += correct
                         c["pck_n"] += int(okr.sum())
+                if sheet is not None and i in {0, n_frames // 2, n_frames - 1}:
+                    small = cv2.resize(frame, (320, round(320 * H / W)), interpolation=cv2.INTER_AREA)
+                    labels = [f"{h.handedness[:1].upper()} {h.score:.2f}" if h.owner else f"ref {h.handedness[:1].upper()}"
+                              for h in drawn]
+                    tiles.append((f"{cam} {i}", draw_hands(small, drawn, 320 / W, labels=labels)))
         out["cameras"][cam] = {"kb4_fit_rms_px": rms, "reference_hands": cam_ref, "matched": cam_found,
                                "rim_hands": cam_rim}
+    if sheet is not None and tiles:
+        legend = (("detected left", COLOURS[("wearer", "left")]), ("detected right", COLOURS[("wearer", "right")]),
+                  ("device tracker (ref)", UNOWNED))
+        write_sheet(str(sheet), contact_sheet(tiles, 3, legend))
+        out["sheet"] = str(sheet)
     out.update({"reference_hands": tot["ref"], "matched": tot["found"],
                 "recall_vs_device_tracker": tot["found"] / tot["ref"] if tot["ref"] else None,
                 "pck_0_1": tot["pck_c"] / tot["pck_n"] if tot["pck_n"] else None,
@@ -677,7 +697,8 @@ def run_all(root: Path, out: Path | None = None, hot3d_max_clips: int | None = N
         except ImportError:
             rep["aria_gen2"] = {"absent": "projectaria_tools is not installed"}
         else:
-            rep["aria_gen2"] = aria_eval(vrs) if vrs.is_file() else _absent(vrs)
+            out_dir.mkdir(parents=True, exist_ok=True)
+            rep["aria_gen2"] = aria_eval(vrs, sheet=out_dir / "aria_gen2_overlays.jpg") if vrs.is_file() else _absent(vrs)
         clips = root / HOT3D_CLIPS
         rep["hot3d_clips"] = (hot3d_eval(clips, out_dir / "hot3d_clips", max_clips=hot3d_max_clips)
                               if clips.is_dir() else _absent(clips))

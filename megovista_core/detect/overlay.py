@@ -89,7 +89,7 @@ def _text(img: Image, text: str, org: tuple[int, int], colour: tuple[int, int, i
 
 
 def draw_hands(image: Image, hands: Sequence[HandDetection], scale: float = 1.0,
-               min_confidence: float = 0.05) -> Image:
+               min_confidence: float = 0.05, labels: Sequence[str] | None = None) -> Image:
     """Draw hands on (a copy of) an image.
 
     Args:
@@ -98,13 +98,14 @@ def draw_hands(image: Image, hands: Sequence[HandDetection], scale: float = 1.0,
         hands: the frame's hands (tracked or not).
         scale: image pixels per keypoint pixel.
         min_confidence: keypoints (and bones) below it are left out.
+        labels: each hand's caption instead of :func:`hand_label`'s.
 
     Returns:
         The BGR overlay.
     """
     out = as_bgr(image)
     font = max(0.3, min(0.6, out.shape[1] / 700))
-    for h in hands:
+    for k, h in enumerate(hands):
         colour = hand_colour(h)
         uv = (h.keypoints[:, :2] + 0.5) * scale - 0.5
         ok = (h.keypoints[:, 2] >= min_confidence) & np.all(np.isfinite(uv), axis=1)
@@ -117,19 +118,27 @@ def draw_hands(image: Image, hands: Sequence[HandDetection], scale: float = 1.0,
         for j in np.flatnonzero(ok):
             cv2.circle(out, tuple(int(x) for x in pts[j]), 2 * 4, colour, -1, cv2.LINE_AA, shift=2)
         if ok.any():
-            top = uv[ok][np.argmin(uv[ok, 1])]
+            # Above the hand; below it for a hand without an owner (a reference drawn beside).
+            top = uv[ok][np.argmin(uv[ok, 1])] if h.owner else uv[ok][np.argmax(uv[ok, 1])] + [0, 18]
             org = (int(np.clip(top[0] - 20, 0, out.shape[1] - 60)), int(np.clip(top[1] - 6, 12, out.shape[0] - 2)))
-            _text(out, hand_label(h), org, colour, font)
+            _text(out, hand_label(h) if labels is None else labels[k], org, colour, font)
     return out
 
 
-def contact_sheet(tiles: Sequence[tuple[str, Image]], columns: int = 0, legend: bool = True) -> Image:
+LEGEND: tuple[tuple[str, tuple[int, int, int]], ...] = (
+    ("wearer left", COLOURS[("wearer", "left")]), ("wearer right", COLOURS[("wearer", "right")]),
+    ("other", COLOURS[("other", "left")]), ("#track L/R W/O, f = filled", (255, 255, 255)))
+
+
+def contact_sheet(tiles: Sequence[tuple[str, Image]], columns: int = 0,
+                  legend: bool | Sequence[tuple[str, tuple[int, int, int]]] = True) -> Image:
     """Tiles in a grid, each with its caption at the top left, and a legend above.
 
     Args:
         tiles: (caption, BGR image) pairs, of one size.
         columns: tiles per row (0: about square).
-        legend: draw the colour legend above the grid.
+        legend: draw the colour legend (:data:`LEGEND`, or these (text, colour) entries) above
+            the grid; False: none.
     """
     if not tiles:
         raise ValueError("a contact sheet needs at least one tile")
@@ -149,10 +158,7 @@ def contact_sheet(tiles: Sequence[tuple[str, Image]], columns: int = 0, legend: 
         _text(sheet, caption, (c * tw + 5, top + r * th + 16), (255, 255, 255), 0.45)
     if legend:
         x = 6
-        for text, colour in (("wearer left", COLOURS[("wearer", "left")]),
-                             ("wearer right", COLOURS[("wearer", "right")]),
-                             ("other", COLOURS[("other", "left")]),
-                             ("#track L/R W/O, f = filled", (255, 255, 255))):
+        for text, colour in (LEGEND if legend is True else legend):
             _text(sheet, text, (x, 17), colour, 0.45)
             x += 12 + cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0]
     return sheet
@@ -248,5 +254,5 @@ def write_sheet(path: str, sheet: Image, quality: int = 88) -> None:
         f.write(buf.tobytes())
 
 
-__all__ = ["BONES", "OverlayParams", "SheetCollector", "contact_sheet", "draw_hands", "hand_colour",
+__all__ = ["BONES", "LEGEND", "OverlayParams", "SheetCollector", "contact_sheet", "draw_hands", "hand_colour",
            "hand_label", "write_sheet"]
