@@ -134,8 +134,8 @@ def run(params: DepthParams, inputs: StageInputs, workdir: Path, progress: Progr
                 hands = tracks.get(ts, [])
                 seen.add(ts)
                 is_kf = frame.sequence in keyframes
-                if hands or is_kf:
-                    images = {c: frame.image(c) for c in cams}
+                # Decoded when read: a box seen by one side camera never decodes the other one.
+                images = frame.images(cams)
                 if hands:
                     reqs = [RoiRequest(tuple(float(v) for v in h.bbox),  # type: ignore[arg-type]
                                        (float(h.wrist[0]), float(h.wrist[1])), h.track) for h in hands]

@@ -24,7 +24,7 @@ import time
 import types
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import IO, Iterator, Sequence
+from typing import IO, Iterator, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -154,6 +154,32 @@ class RigFrame:
                 img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
             self._decoded[name] = img
         return img
+
+    def images(self, cameras: Sequence[str] | None = None) -> FrameImages:
+        """``cameras`` (default all of this frame's) as a mapping that decodes on first read."""
+        return FrameImages(self, self.cameras if cameras is None else cameras)
+
+
+class FrameImages(Mapping[str, np.ndarray]):
+    """The images of a rig frame as a read-only mapping camera -> image that decodes an image
+    only when it is read (:meth:`RigFrame.image`): a consumer that needs some cameras of a frame
+    decodes only those."""
+
+    __slots__ = ("_frame", "_cameras")
+
+    def __init__(self, frame: "RigFrame", cameras: Sequence[str]) -> None:
+        self._frame, self._cameras = frame, tuple(cameras)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name not in self._cameras:
+            raise KeyError(name)
+        return self._frame.image(name)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._cameras)
+
+    def __len__(self) -> int:
+        return len(self._cameras)
 
 
 class Recording:

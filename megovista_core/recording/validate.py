@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from mcap.records import Message
 
@@ -193,7 +194,7 @@ class _MessageChecker:
         self.times[topic].append(msg.log_time)
         if self.sample is None or seq in self.sample:
             self._pending.append(self._pool.submit(_decode_check, topic, seq, img.data,
-                                                   self.sizes[topic]))
+                                                   self.sizes[topic], img.format))
             self.decoded += 1
             while len(self._pending) > self._limit:
                 self._pending.popleft().result()
@@ -252,9 +253,15 @@ class _MessageChecker:
                                  rule="the images of one rig frame share log_time")
 
 
-def _decode_check(topic: str, sequence: int, data: bytes, size: tuple[int, int]) -> None:
-    """Decode one image (in a worker thread) and check it against the calibration's size."""
-    img = decode_image(data)
+def _decode_check(topic: str, sequence: int, data: bytes, size: tuple[int, int], fmt: str = "png") -> None:
+    """Decode one image (in a worker thread) and check it against the calibration's size.
+
+    A JPEG is decoded to grey: the whole entropy-coded stream is still decoded and its size
+    checked, without the chroma upsampling and colour conversion (30 % of the decode); a JPEG
+    that decodes is 8-bit grey or BGR by construction. A PNG is decoded as stored (its bit
+    depth and channels are checked).
+    """
+    img = decode_image(data, cv2.IMREAD_GRAYSCALE if fmt == "jpeg" else cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(f"image {sequence} on {topic} does not decode", topic=topic,
                          field="data", rule="image data must decode as its format")
