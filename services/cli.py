@@ -32,6 +32,8 @@ def _settings(a: argparse.Namespace) -> ServiceSettings:
     over: dict = {}
     if getattr(a, "workers", None):
         over["embedded_workers"] = a.workers
+    if getattr(a, "cpus", None):
+        over["cpus"] = a.cpus
     if getattr(a, "plugin", None):
         over["plugins"] = parse_plugins(a.plugin)
     if getattr(a, "embedded", False):
@@ -182,7 +184,11 @@ def add_service_commands(sub: argparse._SubParsersAction) -> None:
     embedded_flags(s)
     s.add_argument("--host", default=os.environ.get("MEGOVISTA_API_HOST", "127.0.0.1"))
     s.add_argument("--port", type=int, default=int(os.environ.get("MEGOVISTA_API_PORT", "8000")))
-    s.add_argument("--workers", type=int, default=0, help="in-process stage threads (embedded)")
+    s.add_argument("--workers", type=int, default=0,
+                   help="concurrent stage runs (embedded; default: one per CPU of --cpus, each in a process "
+                        "of its own with its share of the threads)")
+    s.add_argument("--cpus", type=int, default=0,
+                   help="CPU budget of the in-process workers (embedded; default MEGOVISTA_CPUS or the machine's cores)")
     s.add_argument("--plugin", action="append", metavar="NAME=PATH",
                    help="a plug-in input of the in-process workers: mano_dir=DIR, stereo_onnx=FILE, "
                         "hand_detector_onnx=FILE (repeatable; or MEGOVISTA_PLUGINS)")

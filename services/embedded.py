@@ -9,6 +9,7 @@ builds the queue, the context over it, then the workers over both.
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 from pathlib import Path
@@ -18,6 +19,8 @@ from sqlalchemy.exc import InterfaceError, OperationalError
 from services import db as dbmod
 from services.context import ServiceContext, build_context
 from services.dispatch import LocalQueue
+from megovista_core.scheduler import run_stage_isolated
+from megovista_core.stage import run_stage
 from services.executor import Outcome, execute_stage
 from services.reconciler import reconcile
 from services.settings import ServiceSettings
@@ -34,10 +37,14 @@ class LocalWorkers:
         ctx: the context whose dispatcher is ``queue``.
         queue: the queue to consume.
         stage_threads: concurrent stage runs.
+        stage_cpus: each stage run in a process of its own with this many threads
+            (:func:`megovista_core.scheduler.run_stage_isolated`); ``None`` runs it in the thread.
     """
 
-    def __init__(self, ctx: ServiceContext, queue: LocalQueue, stage_threads: int = 1) -> None:
+    def __init__(self, ctx: ServiceContext, queue: LocalQueue, stage_threads: int = 1,
+                 stage_cpus: int | None = None) -> None:
         self.ctx, self.queue = ctx, queue
+        self._runner = run_stage if stage_cpus is None else functools.partial(run_stage_isolated, cpus=stage_cpus)
         self._threads = [threading.Thread(target=self._stage_loop, daemon=True, name=f"megovista-stage-{i}")
                          for i in range(max(1, stage_threads))]
         self._threads.append(threading.Thread(target=self._webhook_loop, daemon=True, name="megovista-webhook"))
@@ -51,7 +58,8 @@ class LocalWorkers:
         while (msg := self.queue.get_stage()) is not None:
             episode_id, stage = msg
             try:
-                res = execute_stage(self.ctx, episode_id, stage, owner=f"embedded:{threading.get_ident()}")
+                res = execute_stage(self.ctx, episode_id, stage, owner=f"embedded:{threading.get_ident()}",
+                                    runner=self._runner)
             except Exception:  # the reconciler heals what is left behind
                 log.exception("stage %s of %s crashed outside its run", stage, episode_id)
                 continue
@@ -118,7 +126,7 @@ def start_embedded(settings: ServiceSettings) -> tuple[ServiceContext, EmbeddedR
     dbmod.upgrade(settings.database_url)
     queue = LocalQueue()
     ctx = build_context(settings, queue)
-    workers = LocalWorkers(ctx, queue, settings.embedded_workers).start()
+    workers = LocalWorkers(ctx, queue, *settings.embedded_stage_runs()).start()
     report = reconcile(ctx, startup=True)  # messages of a previous process died with it
     if report.stale or report.lost:
         log.info("embedded start-up resumed %s", report.to_dict())

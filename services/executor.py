@@ -34,6 +34,7 @@ import traceback
 from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
+from typing import Any, Callable
 
 from sqlalchemy import select, update
 from sqlalchemy.exc import OperationalError
@@ -48,6 +49,8 @@ from services.redact import redact
 from services.storage import ObjectNotFound, keys
 
 log = logging.getLogger(__name__)
+# run_stage's signature: (spec, params, inputs, folder, key, progress) -> the core's StageRun
+StageRunner = Callable[..., Any]
 
 
 class Outcome(str, enum.Enum):
@@ -266,8 +269,12 @@ def _backoff(ctx: ServiceContext, attempt: int) -> float:
     return min(600.0, ctx.settings.retry_backoff_s * 2.0 ** max(0, attempt - 1))
 
 
-def execute_stage(ctx: ServiceContext, episode_id: str, stage: str, owner: str | None = None) -> ExecResult:
-    """Run ``stage`` of ``episode_id`` if it is its turn (see the module docstring)."""
+def execute_stage(ctx: ServiceContext, episode_id: str, stage: str, owner: str | None = None,
+                  runner: StageRunner = run_stage) -> ExecResult:
+    """Run ``stage`` of ``episode_id`` if it is its turn (see the module docstring).
+
+    ``runner`` runs the stage: :func:`~megovista_core.stage.run_stage` in this thread, or embedded
+    mode's :func:`~megovista_core.scheduler.run_stage_isolated` (a process of its own)."""
     owner = owner or ctx.owner
     if stage not in ctx.plan.stages:
         return ExecResult(Outcome.NOOP, detail=f"stage {stage} is not in this worker's plan")
@@ -329,9 +336,9 @@ def execute_stage(ctx: ServiceContext, episode_id: str, stage: str, owner: str |
                 dep_folders[d] = scratch / "deps" / d
                 ctx.store.download_folder(dkey, dep_folders[d])
             folder = scratch / "out" / key
-            result = run_stage(spec, params,
-                               StageInputs(recording, dep_folders, user, {"recording": sha, **hashes}),
-                               folder, key, hb.progress)
+            result = runner(spec, params,
+                            StageInputs(recording, dep_folders, user, {"recording": sha, **hashes}),
+                            folder, key, hb.progress)
             hb.beat()
             if hb.abort == "lost":
                 raise StageAborted("lost")

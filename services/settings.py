@@ -73,7 +73,12 @@ class ServiceSettings:
         create_bucket: ``megovista serve`` creates the S3 bucket when missing (else it refuses
             to start, naming the bucket).
         validate_decode: how much of a recording ``commit`` decodes (``sample`` or ``all``).
-        embedded_workers: in-process worker threads (embedded mode).
+        cpus: the CPU budget of embedded mode's in-process workers (``0``: the machine's cores).
+        embedded_workers: concurrent stage runs of embedded mode (``0``: follow ``cpus``, one per
+            CPU, so an episode's ``head`` runs beside its ``detect → depth``). With more than one,
+            each stage runs in a process of its own with ``cpus // embedded_workers`` threads
+            (BLAS, OpenMP, OpenCV, torch capped; :mod:`megovista_core.scheduler`); with one, in the
+            worker thread as it is.
         webhook_timeout_s: timeout of one webhook call.
         api_host, api_port: where ``megovista serve`` listens.
     """
@@ -113,7 +118,8 @@ class ServiceSettings:
     metrics_token: str | None = None
     create_bucket: bool = True
     validate_decode: str = "sample"
-    embedded_workers: int = 1
+    cpus: int = 0
+    embedded_workers: int = 0
     webhook_timeout_s: float = 10.0
     api_host: str = "127.0.0.1"
     api_port: int = 8000
@@ -126,11 +132,23 @@ class ServiceSettings:
             raise InputError("validate_decode must be sample or all", field="validate_decode")
         if self.max_attempts < 1:
             raise InputError("max_attempts must be >= 1", field="max_attempts")
+        if self.cpus < 0 or self.embedded_workers < 0:
+            raise InputError("cpus and embedded_workers must be >= 0 (0: the machine's cores)",
+                             field="cpus" if self.cpus < 0 else "embedded_workers")
 
     @property
     def embedded_mode(self) -> bool:
         """True when work runs in-process (no broker)."""
         return self.broker_url is None
+
+    def embedded_stage_runs(self) -> tuple[int, int | None]:
+        """(concurrent stage runs, CPUs each) of embedded mode; ``None``: one run at a time, in
+        the worker thread with no thread caps."""
+        from megovista_core.scheduler import cpu_budget
+
+        budget = cpu_budget(self.cpus or None)
+        runs = self.embedded_workers or budget
+        return runs, (None if runs == 1 else max(1, budget // runs))
 
     @classmethod
     def from_env(cls, environ: Mapping[str, str] | None = None, **overrides: Any) -> "ServiceSettings":

@@ -35,6 +35,10 @@ def cmd_worker(a: argparse.Namespace) -> int:
         logging.getLogger(__name__).warning(
             "queue(s) %s name no stage of the plan (%s); they stay empty until such a stage "
             "is registered", ", ".join(unknown), ", ".join(plan.stages))
+    if settings.cpus:  # MEGOVISTA_CPUS: the pod's cores, shared by the pool's processes
+        from megovista_core.scheduler import limit_threads
+
+        limit_threads(max(1, settings.cpus // max(1, a.concurrency)))  # inherited by the forked pool
     app = make_celery(settings, plan)
     if settings.worker_reconcile:
         from workers.tasks import install_worker_reconciler
