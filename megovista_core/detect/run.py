@@ -35,7 +35,8 @@ from megovista_core.camera.kannala_brandt import KannalaBrandt
 from megovista_core.camera.pinhole import Pinhole
 from megovista_core.detect.detections import FrameDetections, write_frames
 from megovista_core.detect.overlay import OverlayParams, SheetCollector, write_sheet
-from megovista_core.detect.stage import Camera, DetectParams, Frame, detect_frames, recording_frames, track_frames
+from megovista_core.detect.stage import (Camera, DetectParams, Frame, detect_frames, needs_images, recording_frames,
+                                         track_frames)
 from megovista_core.detect.track_finalize import TrackResult
 from megovista_core.errors import InputError
 from megovista_core.params import Params, bad
@@ -212,7 +213,7 @@ def run_detect(input_path: str | Path, out: str | Path, params: DetectRunParams 
             model: Camera = rec.calibration.mid.model
             fps = rec.fps
             n = rec.num_frames if params.max_frames is None else min(rec.num_frames, params.max_frames)
-            frames = recording_frames(rec, True, n)
+            frames = recording_frames(rec, params.with_sheet or needs_images(params.detect, user), n)
             sheet = SheetCollector(params.sheet, n)
             if params.with_sheet:
                 frames = sheet.watch(frames)

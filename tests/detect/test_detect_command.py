@@ -124,3 +124,17 @@ def test_overlay_draws_each_owner_in_its_colour() -> None:
     for i in range(40):
         col.add(i, img)
     assert len(col.chosen()) == 3 and col.chosen()[0] == 0 and len(col.kept) < 6
+
+
+def test_recording_replay_without_a_sheet_decodes_nothing(tiny_episode: Path, tmp_path: Path,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    from megovista_core.recording import reader
+
+    def no_decoding(*a, **k):
+        raise AssertionError("an image was decoded")
+
+    monkeypatch.setattr(reader.RigFrame, "image", no_decoding)
+    out = tmp_path / "out"
+    assert main(["detect", str(tiny_episode / "recording.mcap"), str(out), "--detections",
+                 str(tiny_episode / "detections.jsonl"), "--sheet-frames", "0", "--max-frames", "7"]) == 0
+    assert len((out / "hands" / "tracks.jsonl").read_text().splitlines()) == 7
