@@ -72,9 +72,11 @@ def profile_rows(manifests: Mapping[str, Mapping[str, Any]], end_to_end_s: float
                         "decode_images": dec.get("images"), "decode_s": dec.get("cpu_s"),
                         "peak_gib": round(m.get("peak_rss_bytes", 0) / 2**30, 3)}
 
-    def total(key: str) -> float | None:
+    def total(key: str) -> float | int | None:
         vals = [s[key] for s in stages.values() if s[key] is not None]
-        return round(float(sum(vals)), 3) if vals else None
+        if not vals:
+            return None
+        return int(sum(vals)) if all(isinstance(v, int) for v in vals) else round(float(sum(vals)), 3)
 
     floor_s = float(floor.get("floor_s") or 0.0)
     episode = {"end_to_end_s": round(end_to_end_s, 2), "stage_wall_sum_s": total("wall_s"),

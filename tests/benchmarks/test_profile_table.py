@@ -41,6 +41,7 @@ def test_the_profile_sums_the_stages_and_compares_the_whole_with_the_floor() -> 
     rows = {line.split()[1]: line.split() for line in text.splitlines() if line.startswith("ep-d0-0")}
     assert set(rows) == {"ingest", "head", "detect", "whole"}
     assert rows["head"][2:8] == ["10.0", "9.5", "1", "450", "1.2", "1.50"]
+    assert rows["whole"][2:6] == ["12.0", "13.9", "—", "750"]
     assert "8.0x the floor" in text
 
 
