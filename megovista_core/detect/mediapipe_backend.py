@@ -66,6 +66,8 @@ class MediaPipeParams(Params):
         expected_hands: while fewer tracks live, the palm detector runs on every frame (the
             wearer's two hands are in view most of the time).
         palm_interval_s: otherwise it looks for new hands this often.
+        dorsal_weight: weight (log-odds) of the seen-from-behind chirality in handedness; 0
+            leaves handedness to the network (photographs of palms).
         zoom_tiles: besides the views, one zoomed tile (0.6× the field) per palm run, in turn.
         palm_rotations_deg: the views are also seen turned by these angles (the palm detector
             misses hands that enter the image sideways).
@@ -86,6 +88,8 @@ class MediaPipeParams(Params):
     max_hands: int = 4
     expected_hands: int = 2
     zoom_tiles: bool = True
+    dorsal_weight: float = 3.0
+    track_handedness: bool = False
     palm_rotations_deg: tuple[int, ...] = ()
     palm_interval_s: float = 0.2
     duplicate_radius: float = 0.25
@@ -211,7 +215,8 @@ class _Track:
     ok: NDArray[np.bool_]
     in_crop: NDArray[np.bool_]
     presence: float
-    right_sum: float
+    right_evidence: float
+    last_evidence: float
     frames: int
     born: int
 
@@ -336,10 +341,26 @@ class MediaPipeDetector:
                    float(np.linalg.norm(b[both].max(0) - b[both].min(0))), 1.0)
         return d < self.params.duplicate_radius * diag
 
+    def _right_evidence(self, lm: Landmarks) -> float:
+        """Log-odds that a crop's hand is a right hand: the network's handedness plus, with
+        weight ``dorsal_weight``, the chirality of its keypoints seen from the back.
+
+        Seen from behind the knuckles (the wearer's own view of their hands) a right hand's
+        index → pinky knuckles turn clockwise about the wrist in the image, a left hand's
+        anticlockwise; the network, trained mostly on palms facing the camera, often says
+        the opposite on head-worn footage. The cue is the normalised cross product of
+        wrist → index knuckle and wrist → little-finger knuckle (image y down), in [-1, 1].
+        """
+        q = min(max(lm.right, 1e-4), 1 - 1e-4)
+        v1, v2 = lm.uv[5] - lm.uv[0], lm.uv[17] - lm.uv[0]
+        cross = (v1[0] * v2[1] - v1[1] * v2[0]) / max(float(np.linalg.norm(v1) * np.linalg.norm(v2)), 1e-9)
+        return float(np.log(q / (1 - q))) + self.params.dorsal_weight * cross
+
     def _new_track(self, crop: Crop, lm: Landmarks, uv: Array, ok: NDArray[np.bool_], index: int) -> _Track:
         inside = np.all((lm.uv >= -0.5) & (lm.uv < LANDMARK_SIZE - 0.5), axis=1)
         self._serial += 1
-        return _Track(crop, uv, ok, inside, lm.presence, lm.right, 1, index)
+        e = self._right_evidence(lm)
+        return _Track(crop, uv, ok, inside, lm.presence, e, e, 1, index)
 
     def detect(self, image: NDArray[np.uint8] | None, timestamp_ns: int = 0, index: int = 0,
                seeds: list[Array] | None = None) -> list[HandDetection]:
@@ -374,7 +395,8 @@ class MediaPipeDetector:
                 continue
             tr.crop, tr.uv, tr.ok, tr.presence = crop, uv, ok, lm.presence
             tr.in_crop = np.all((lm.uv >= -0.5) & (lm.uv < LANDMARK_SIZE - 0.5), axis=1)
-            tr.right_sum += lm.right
+            tr.last_evidence = self._right_evidence(lm)
+            tr.right_evidence += tr.last_evidence
             tr.frames += 1
             if any(self._same_hand(tr.uv, tr.ok, k.uv, k.ok) for k in kept):
                 continue
@@ -471,7 +493,7 @@ class MediaPipeDetector:
         conf = np.where(tr.ok & tr.in_crop, tr.presence, np.where(tr.ok, 0.5 * tr.presence, 0.0))
         kp = np.concatenate([tr.uv, conf[:, None]], 1)
         box = keypoint_box(tr.uv, tr.ok, m.width, m.height, self.params.box_margin)
-        side = "right" if tr.right_sum / tr.frames >= 0.5 else "left"
+        side = "right" if (tr.right_evidence if self.params.track_handedness else tr.last_evidence) >= 0.0 else "left"
         return HandDetection(box, tr.presence, side, kp)
 
 
@@ -479,7 +501,8 @@ class PerspectiveLandmarker:
     """The backend on one ordinary photograph (a pinhole camera of the image, no tracking)."""
 
     def __init__(self, params: MediaPipeParams = MediaPipeParams(), max_hands: int = 4) -> None:
-        self.params = params.replace({"static_image_mode": True, "max_hands": max_hands})
+        # photographs: no tracking, and no seen-from-behind prior on handedness
+        self.params = params.replace({"static_image_mode": True, "max_hands": max_hands, "dorsal_weight": 0.0})
         self._det: dict[tuple[int, int], MediaPipeDetector] = {}
 
     def _detector(self, image_bgr: NDArray[np.uint8]) -> MediaPipeDetector:
@@ -504,7 +527,7 @@ class PerspectiveLandmarker:
         if hit is None:
             return None
         _, lm, uv, _ = hit
-        return ViewHand(uv, "right" if lm.right >= 0.5 else "left", lm.presence)
+        return ViewHand(uv, "right" if det._right_evidence(lm) >= 0 else "left", lm.presence)
 
     def close(self) -> None:
         self._det = {}

@@ -17,6 +17,7 @@ Works on the track ids of :func:`megovista_core.detect.tracker.associate`:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import combinations
 from typing import Sequence
 
 import numpy as np
@@ -189,6 +190,43 @@ def split_by_handedness(frames: Sequence[FrameDetections], track_ids: list[list[
     return out
 
 
+def place_sides(frames: list[FrameDetections], hand_of: dict[int, str], margin_of: dict[int, float],
+                params: TrackerParams) -> int:
+    """Two wearer tracks that share frames and claim one side: the less certain one takes the
+    other side when it lies on that side of the other in the image (a left hand left of the
+    right one) and its vote margin is below ``placed_handedness``. Changes ``frames`` and
+    ``hand_of`` in place.
+
+    Returns:
+        The number of detections whose handedness changed.
+    """
+    wrist_u: dict[int, dict[int, float]] = {}
+    for f, fr in enumerate(frames):
+        for h in fr.hands:
+            if h.owner == "wearer":
+                wrist_u.setdefault(h.track, {})[f] = float(h.keypoints[0, 0])
+    flipped: set[int] = set()
+    for a, b in combinations(sorted(wrist_u), 2):
+        if hand_of[a] != hand_of[b] or a in flipped or b in flipped:
+            continue
+        shared = wrist_u[a].keys() & wrist_u[b].keys()
+        if len(shared) < params.min_wearer_frames:
+            continue
+        weak, strong = (a, b) if margin_of[a] <= margin_of[b] else (b, a)
+        other = "left" if hand_of[weak] == "right" else "right"
+        du = float(np.mean([wrist_u[weak][f] - wrist_u[strong][f] for f in shared]))
+        if (du < 0) == (other == "left") and margin_of[weak] < params.placed_handedness:
+            hand_of[weak] = other
+            flipped.add(weak)
+    n = 0
+    for fr in frames:
+        for h in fr.hands:
+            if h.track in flipped:
+                h.handedness = hand_of[h.track]
+                n += 1
+    return n
+
+
 def finalize(frames: Sequence[FrameDetections], track_ids: list[list[int]], features: Sequence[DetectionFeatures],
              fps: float, ownership: OwnershipParams = OwnershipParams(),
              params: TrackerParams = TrackerParams()) -> TrackResult:
@@ -238,7 +276,8 @@ def finalize(frames: Sequence[FrameDetections], track_ids: list[list[int]], feat
             out[f].hands.append(h)
             wearer_score[(f, len(out[f].hands) - 1)] = float(x)
             prev = (f, d, bool(w), float(x))
-    n_demoted = n_swapped = 0
+    n_swapped = place_sides(out, hand_of, margin_of, params)
+    n_demoted = 0
     for f, fr in enumerate(out):
         for side in ("left", "right"):
             claim = [i for i, h in enumerate(fr.hands) if h.owner == "wearer" and h.handedness == side]
@@ -258,4 +297,4 @@ def finalize(frames: Sequence[FrameDetections], track_ids: list[list[int]], feat
     return TrackResult(out, hand_of, margin_of, len(members), n_filled, n_demoted, n_swapped, n_moved)
 
 
-__all__ = ["TrackResult", "finalize", "repair_spikes", "split_by_handedness"]
+__all__ = ["TrackResult", "finalize", "place_sides", "repair_spikes", "split_by_handedness"]

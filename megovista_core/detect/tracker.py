@@ -41,6 +41,9 @@ class TrackerParams(Params):
         velocity_gain: weight of the newest measured velocity in the track's estimate.
         fill_gap_s: gaps up to this long between detections of one owner are interpolated.
         weak_handedness: a vote margin (|Σ±score| / Σscore) below this is weak.
+        placed_handedness: when two wearer hands claim one side, the one with the smaller
+            margin takes the free side if its margin is below this and it lies on that side
+            of the other (a left hand left of the right one, in the image).
         w_forearm: cost per π of angle between the track's and the detection's 3D forearm
             direction (two hands that touch point different ways).
         w_owner: cost of a wearer log-odds difference of 10 (a touching bystander's hand
@@ -67,6 +70,7 @@ class TrackerParams(Params):
     velocity_gain: float = 0.6
     fill_gap_s: float = 0.25
     weak_handedness: float = 0.3
+    placed_handedness: float = 0.7
     w_forearm: float = 0.8
     w_owner: float = 0.5
     handedness_evidence: float = 2.9
