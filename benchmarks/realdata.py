@@ -16,7 +16,9 @@ must-reach column of issue 13 that the printed table and the real-data test both
   its cameras, its joint order mapped to OpenPose's, :func:`load_interhand`): a predicted
   keypoint is correct within ``alpha · max(box w, box h)`` of the label (alpha 0.1 and 0.2),
   the box being the label's; MediaPipe (:class:`PerspectiveLandmarker`) on a square crop of
-  3× the box around its centre (``pck_0_1``, ``pck_0_2``; the 2× crop beside, ``crop_2x``).
+  3× the box around its centre (``pck_0_1``, ``pck_0_2``; the 2× crop beside, ``crop_2x``; and
+  where the backend takes a box, the top-down protocol — the landmark model given the label's
+  box in the 3× crop, ``top_down``).
   A hand not found counts its keypoints as wrong. FreiHAND and Panoptic also go through the
   whole backend on a synthetic fisheye (*fisheye*: the photograph warped into a 190° KB
   image, views, keypoints mapped back; :func:`fisheye_protocol`).
@@ -136,7 +138,7 @@ def _closest(hands: list[ViewHand], gt: Labelled) -> ViewHand | None:
 
 
 def crop_protocol(items: list[Labelled], landmarker: Callable[[NDArray[np.uint8]], list[ViewHand]],
-                  scale: float = CROP_SCALE, size: int = 256) -> dict[str, Any]:
+                  scale: float = CROP_SCALE, size: int = 256, top_down: bool = False) -> dict[str, Any]:
     """PCK@0.1 and @0.2 with MediaPipe on a square crop of ``scale`` × the box around its centre.
 
     Args:
@@ -144,6 +146,9 @@ def crop_protocol(items: list[Labelled], landmarker: Callable[[NDArray[np.uint8]
         landmarker: an ordinary-image landmarker (:class:`PerspectiveLandmarker`).
         scale: the crop's side in units of the box's longer side.
         size: the crop is resampled to this many pixels a side.
+        top_down: give the landmarker the label's box (``landmarker.in_box(crop, box)``: the
+            landmark model alone, the field's top-down protocol) instead of letting it find
+            the hand in the crop.
     """
     correct = total = found = c2 = 0
     for gt in items:
@@ -154,7 +159,12 @@ def crop_protocol(items: list[Labelled], landmarker: Callable[[NDArray[np.uint8]
         x0, y0 = c - s / 2
         M = np.array([[size / s, 0, -x0 * size / s], [0, size / s, -y0 * size / s]])
         crop = cv2.warpAffine(img, M, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        hands = landmarker(crop)
+        if top_down:
+            half = 0.5 * np.array([w, h]) * size / s
+            hit = landmarker.in_box(crop, np.concatenate([size / 2 - half, size / 2 + half]))  # type: ignore[attr-defined]
+            hands = [] if hit is None else [hit]
+        else:
+            hands = landmarker(crop)
         best = _closest([ViewHand((hd.uv + 0.5) * s / size + np.array([x0, y0]) - 0.5, hd.handedness, hd.score)
                          for hd in hands], gt)
         found += best is not None
@@ -163,13 +173,17 @@ def crop_protocol(items: list[Labelled], landmarker: Callable[[NDArray[np.uint8]
         correct += a
         total += b
     return {"pck_0_1": correct / total if total else None, "pck_0_2": c2 / total if total else None,
-            "hands": len(items), "found": found, "keypoints": total, "crop_scale": scale}
+            "hands": len(items), "found": found, "keypoints": total, "crop_scale": scale,
+            "protocol": "top-down (label box given)" if top_down else "detect in the crop"}
 
 
 def pck_report(items: list[Labelled], landmarker: Callable[[NDArray[np.uint8]], list[ViewHand]]) -> dict[str, Any]:
-    """:func:`crop_protocol` on 3× crops (the figures), with the 2× crop's beside (``crop_2x``)."""
+    """:func:`crop_protocol` on 3× crops (the figures), with the 2× crop's beside (``crop_2x``)
+    and, where the landmarker takes a box, the top-down protocol on the 3× crop (``top_down``)."""
     rep = crop_protocol(items, landmarker, CROP_SCALE)
     rep["crop_2x"] = crop_protocol(items, landmarker, 2.0)
+    if hasattr(landmarker, "in_box"):
+        rep["top_down"] = crop_protocol(items, landmarker, CROP_SCALE, top_down=True)
     return rep
 
 
@@ -737,7 +751,8 @@ TABLE_FIGURES = ("aria_gen2.matched", "aria_gen2.reference_hands", "aria_gen2.pc
                  "aria_gen2.matched_without_rim", "aria_gen2.pck_0_1_without_rim", "aria_gen2.ms_per_frame",
                  "freihand.pck_0_1", "freihand.pck_0_2", "panoptic.pck_0_1", "panoptic.pck_0_2",
                  "onehand10k.pck_0_1", "onehand10k.pck_0_2", "interhand.pck_0_1", "interhand.pck_0_2",
-                 "freihand.crop_2x.pck_0_2", "panoptic.crop_2x.pck_0_2",
+                 "freihand.crop_2x.pck_0_2", "panoptic.crop_2x.pck_0_2", "freihand.top_down.pck_0_2",
+                 "panoptic.top_down.pck_0_2", "onehand10k.top_down.pck_0_2", "interhand.top_down.pck_0_2",
                  "hot3d_clips.one_hand_fraction", "hot3d_clips.two_hands_fraction",
                  "hot3d_clips.two_hands_fraction_detected", "hot3d_clips.tracks_per_hand_mean",
                  "hot3d_clips.tracks_per_hand_max", "hot3d_clips.handedness_changes_per_track",
