@@ -31,7 +31,9 @@ must-reach column of issue 13 that the printed table and the real-data test both
   refitted to KB4 (:func:`fit_kb4`) and the backend runs in video mode (tracking, each
   camera's frames in order) on the raw fisheye frames; its hands are compared with the
   on-device hand tracker's 21 landmarks projected into the same camera (a reference, not
-  ground truth): matched hands, mean keypoint distance and PCK@0.1 of the reference's box.
+  ground truth): matched hands, mean keypoint distance and PCK@0.1 of the reference's box; where
+  the backend takes seeds, each camera is also handed the boxes the other cameras' hands
+  carry into it (cross-camera seeding; the figures without it beside, ``without_seeds``).
   A reference hand whose landmarks' centroid lies more than :data:`RIM_DEG` (70°) off the
   camera's optical axis is a *rim* hand — beyond the field the views cover, on the lens rim —
   counted in ``matched``/``pck_0_1`` and reported apart (``rim_hands``,
@@ -408,25 +410,40 @@ ARIA_LAYOUT = ViewLayout(directions_deg=((0.0, 0.0), (-45.0, 35.0), (45.0, 35.0)
                          size=320)
 
 
+def _detect_takes_seeds() -> bool:
+    """Whether the backend's ``detect`` takes ``seeds`` (boxes carried from another camera)."""
+    import inspect
+
+    try:
+        import megovista_core.detect.cross_camera  # noqa: F401
+    except ImportError:
+        return False
+    return "seeds" in inspect.signature(MediaPipeDetector.detect).parameters
+
+
 def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-front-right",
                                                         "slam-side-left", "slam-side-right"),
               layout: ViewLayout = ARIA_LAYOUT, clahe: bool = False, static_image_mode: bool = False,
-              rim_deg: float = RIM_DEG, sheet: Path | None = None) -> dict[str, Any]:
+              rim_deg: float = RIM_DEG, sheet: Path | None = None, cross_camera: bool | None = None) -> dict[str, Any]:
     """The backend on Aria Gen2 SLAM fisheye frames against the on-device hand tracker.
 
-    Video mode by default (``static_image_mode=False``: each camera's frames in order through
-    one detector). The SLAM cameras look forward and sideways rather than down:
-    ``ARIA_LAYOUT`` adds a view straight down to the default three (where the backend still
-    takes a layout). A reference hand whose landmark centroid lies more than ``rim_deg`` off
-    the camera's axis is a rim hand (see the module docstring). With ``sheet``, an overlay
-    sheet of each camera's first, middle and last frames goes there: the detections in the
-    wearer's colours, the device tracker's hands (``ref``) in grey with thin lines."""
-    from megovista_core.detect.detections import HandDetection
-    from megovista_core.detect.overlay import COLOURS, UNOWNED, contact_sheet, draw_hands, write_sheet
-
+    Video mode by default (``static_image_mode=False``: one detector per camera, its frames in
+    order; the cameras advance in lockstep). The SLAM cameras look forward and sideways rather
+    than down: ``ARIA_LAYOUT`` adds a view straight down to the default three (where the
+    backend still takes a layout). With ``cross_camera`` (default: when the backend takes
+    seeds) each camera's detector is also given the boxes where the other cameras' latest
+    hands land in it (:func:`~megovista_core.detect.cross_camera.carry_box`, the calibrated
+    extrinsics, a wearer's reach ranges). A reference hand whose landmark centroid lies more
+    than ``rim_deg`` off the camera's axis is a rim hand (see the module docstring). With
+    ``sheet``, an overlay sheet of each camera's first, middle and last frames goes there: the
+    detections in the wearer's colours, the device tracker's hands (``ref``) in grey."""
     from projectaria_tools.core import data_provider
     from projectaria_tools.core.stream_id import StreamId
 
+    from megovista_core.detect.detections import HandDetection
+    from megovista_core.detect.overlay import COLOURS, UNOWNED, contact_sheet, draw_hands, write_sheet
+
+    seeded = _detect_takes_seeds() if cross_camera is None else cross_camera
     p = data_provider.create_vrs_data_provider(str(vrs))
     dc = p.get_device_calibration()
     hand_sid = StreamId("371-1")
@@ -443,6 +460,7 @@ def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-fr
     params = mediapipe_params(layout=layout, static_image_mode=static_image_mode, clahe=clahe,
                               min_detection_confidence=0.3)
     tiles: list[tuple[str, NDArray[np.uint8]]] = []
+    rig: dict[str, dict[str, Any]] = {}
     for cam in cameras:
         cc = dc.get_camera_calib(cam)
         W, H = (int(v) for v in cc.get_image_size())
@@ -453,18 +471,35 @@ def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-fr
 
         model, rms = fit_kb4(project, W, H, float(np.degrees(cc.get_max_solid_angle())))
         T_dc = cc.get_transform_device_camera().to_matrix()
-        T_cd = np.linalg.inv(T_dc)
         sid = p.get_stream_id_from_label(cam)
-        cam_ref = cam_found = cam_rim = 0
-        n_frames = p.get_num_data(sid)
-        with MediaPipeDetector(model, params) as det:
-            for i in range(n_frames):
-                img, rec = p.get_image_data_by_index(sid, i)
+        rig[cam] = {"model": model, "W": W, "H": H, "T_dc": T_dc, "T_cd": np.linalg.inv(T_dc), "sid": sid,
+                    "n": p.get_num_data(sid), "det": MediaPipeDetector(model, params), "last": [],
+                    "ref": 0, "found": 0, "rim": 0}
+        out["cameras"][cam] = {"kb4_fit_rms_px": rms}
+    try:
+        for i in range(max(c["n"] for c in rig.values())):
+            for cam, c in rig.items():
+                if i >= c["n"]:
+                    continue
+                model, W, H = c["model"], c["W"], c["H"]
+                img, rec = p.get_image_data_by_index(c["sid"], i)
                 frame = img.to_numpy_array()
                 t_ns = rec.capture_timestamp_ns
+                seeds = []
+                if seeded:
+                    from megovista_core.detect.cross_camera import carry_box
+
+                    for other, o in rig.items():
+                        if other == cam:
+                            continue
+                        b_from_a = c["T_cd"] @ o["T_dc"]
+                        for h in o["last"]:
+                            seeds += carry_box(h.keypoints[:, :2], h.keypoints[:, 2] > 0, o["model"], model, b_from_a)
                 t0 = time.perf_counter()
-                hands = det.detect(frame, int(t_ns), i)
+                hands = (c["det"].detect(frame, int(t_ns), i, seeds=seeds) if seeded
+                         else c["det"].detect(frame, int(t_ns), i))
                 times.append(time.perf_counter() - t0)
+                c["last"] = hands
                 k = int(np.argmin(np.abs(hand_ts - t_ns)))
                 if abs(hand_ts[k] - t_ns) > 20e6:
                     continue
@@ -475,7 +510,7 @@ def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-fr
                     if hand is None:
                         continue
                     X = np.asarray(hand.landmark_positions_device, float)              # (21, 3) device
-                    Xc = X @ T_cd[:3, :3].T + T_cd[:3, 3]
+                    Xc = X @ c["T_cd"][:3, :3].T + c["T_cd"][:3, 3]
                     uv, ok = model.project(Xc)
                     ok &= model.in_image(uv)
                     if ok.sum() < 15:
@@ -488,8 +523,8 @@ def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-fr
                     centre = Xc.mean(0)
                     off_axis = float(np.degrees(np.arccos(np.clip(centre[2] / np.linalg.norm(centre), -1, 1))))
                     rim = off_axis > rim_deg
-                    cam_ref += 1
-                    cam_rim += rim
+                    c["ref"] += 1
+                    c["rim"] += rim
                     if rim:
                         rim_angles.append(round(off_axis, 1))
                     box = np.concatenate([ref[okr].min(0), ref[okr].max(0)])
@@ -502,23 +537,28 @@ def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-fr
                     matched = best is not None and best[0] < 0.5 * size
                     correct = 0
                     if matched:
-                        cam_found += 1
+                        c["found"] += 1
                         dists.append(best[0])
                         dd = np.linalg.norm(best[1].keypoints[:, :2] - ref, axis=1)[okr]
                         correct = int((dd <= 0.1 * size).sum())
-                    for c in (tot, core) if not rim else (tot,):
-                        c["ref"] += 1
-                        c["found"] += matched
-                        c["pck_c"] += correct
-                        c["pck_n"] += int(okr.sum())
-                if sheet is not None and i in {0, n_frames // 2, n_frames - 1}:
+                    for cnt in (tot, core) if not rim else (tot,):
+                        cnt["ref"] += 1
+                        cnt["found"] += matched
+                        cnt["pck_c"] += correct
+                        cnt["pck_n"] += int(okr.sum())
+                if sheet is not None and i in {0, c["n"] // 2, c["n"] - 1}:
                     small = cv2.resize(frame, (320, round(320 * H / W)), interpolation=cv2.INTER_AREA)
                     labels = [f"{h.handedness[:1].upper()} {h.score:.2f}" if h.owner else f"ref {h.handedness[:1].upper()}"
                               for h in drawn]
                     tiles.append((f"{cam} {i}", draw_hands(small, drawn, 320 / W, labels=labels)))
-        out["cameras"][cam] = {"kb4_fit_rms_px": rms, "reference_hands": cam_ref, "matched": cam_found,
-                               "rim_hands": cam_rim}
+    finally:
+        for c in rig.values():
+            c["det"].close()
+    for cam, c in rig.items():
+        out["cameras"][cam].update({"reference_hands": c["ref"], "matched": c["found"], "rim_hands": c["rim"]})
     if sheet is not None and tiles:
+        order = {cam: k for k, cam in enumerate(cameras)}
+        tiles.sort(key=lambda t: (order[t[0].rsplit(" ", 1)[0]], int(t[0].rsplit(" ", 1)[1])))
         legend = (("detected left", COLOURS[("wearer", "left")]), ("detected right", COLOURS[("wearer", "right")]),
                   ("device tracker (ref)", UNOWNED))
         write_sheet(str(sheet), contact_sheet(tiles, 3, legend))
@@ -533,7 +573,7 @@ def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-fr
                 "mean_keypoint_distance_px": float(np.mean(dists)) if dists else None,
                 "ms_per_frame": float(np.mean(times) * 1e3) if times else None,
                 "frames": len(times), "mode": "photo" if static_image_mode else "video",
-                "views": len(layout.directions_deg), "clahe": clahe,
+                "cross_camera_seeds": seeded, "views": len(layout.directions_deg), "clahe": clahe,
                 "note": "the on-device tracker is a reference, not ground truth"})
     return out
 
@@ -712,7 +752,14 @@ def run_all(root: Path, out: Path | None = None, hot3d_max_clips: int | None = N
             rep["aria_gen2"] = {"absent": "projectaria_tools is not installed"}
         else:
             out_dir.mkdir(parents=True, exist_ok=True)
-            rep["aria_gen2"] = aria_eval(vrs, sheet=out_dir / "aria_gen2_overlays.jpg") if vrs.is_file() else _absent(vrs)
+            if vrs.is_file():
+                rep["aria_gen2"] = aria_eval(vrs, sheet=out_dir / "aria_gen2_overlays.jpg")
+                if rep["aria_gen2"]["cross_camera_seeds"]:
+                    plain = aria_eval(vrs, cross_camera=False)
+                    rep["aria_gen2"]["without_seeds"] = {k: plain[k] for k in (
+                        "matched", "pck_0_1", "matched_without_rim", "pck_0_1_without_rim", "ms_per_frame")}
+            else:
+                rep["aria_gen2"] = _absent(vrs)
         clips = root / HOT3D_CLIPS
         rep["hot3d_clips"] = (hot3d_eval(clips, out_dir / "hot3d_clips", max_clips=hot3d_max_clips)
                               if clips.is_dir() else _absent(clips))
@@ -749,6 +796,7 @@ def check_targets(report: Mapping[str, Any], targets: Mapping[str, tuple[str, fl
 # Figures of the printed table, in order (the targets' among them).
 TABLE_FIGURES = ("aria_gen2.matched", "aria_gen2.reference_hands", "aria_gen2.pck_0_1", "aria_gen2.rim_hands",
                  "aria_gen2.matched_without_rim", "aria_gen2.pck_0_1_without_rim", "aria_gen2.ms_per_frame",
+                 "aria_gen2.without_seeds.matched", "aria_gen2.without_seeds.pck_0_1",
                  "freihand.pck_0_1", "freihand.pck_0_2", "panoptic.pck_0_1", "panoptic.pck_0_2",
                  "onehand10k.pck_0_1", "onehand10k.pck_0_2", "interhand.pck_0_1", "interhand.pck_0_2",
                  "freihand.crop_2x.pck_0_2", "panoptic.crop_2x.pck_0_2", "freihand.top_down.pck_0_2",
