@@ -29,7 +29,7 @@ must-reach column of issue 13 that the printed table and the real-data test both
   128-px tiles upsampled 3× — COCO's hands are 11–30 px, below the palm detector's reach.
 * **Aria Gen2 fisheye clip** (``aria/data/gen2``): the four SLAM cameras' FISHEYE624 model is
   refitted to KB4 (:func:`fit_kb4`) and the backend runs in video mode (tracking, each
-  camera's frames in order) on the raw fisheye frames; its hands are compared with the
+  camera's frames in order, the cameras in lockstep) on the raw fisheye frames; its hands are compared with the
   on-device hand tracker's 21 landmarks projected into the same camera (a reference, not
   ground truth): matched hands, mean keypoint distance and PCK@0.1 of the reference's box; where
   the backend takes seeds, each camera is also handed the boxes the other cameras' hands
@@ -40,15 +40,17 @@ must-reach column of issue 13 that the printed table and the real-data test both
   ``matched_without_rim``, ``pck_0_1_without_rim``).
 * **HOT3D clips** (``hot3d_clips/*.mp4``, 480×480, 5 s at 30 fps, no labels): each clip
   through ``megovista detect``'s code path (:func:`~megovista_core.detect.run.run_detect`,
-  camera ``fisheye:130`` — the Aria RGB camera's field, downscaled): the fraction of frames
+  camera ``fisheye:130`` — the Aria RGB camera's field: f ≈ 610 px on its 1408-px frame is
+  about 132° across, here downscaled to 480 px): the fraction of frames
   with at least one and with two wearer hands (in ``tracks.jsonl``, gap-filled hands
   included; without them beside), wearer tracks per hand (side) per clip, the detector's
   handedness changes along each wearer track (its per-frame labels, which the track's vote
   overrides), keypoint jitter (the median over wearer keypoints of ``|p(f+1) − 2p(f) +
   p(f−1)|``, px/frame², over three consecutive detected frames of one track), and ms per frame
   (decode, detection, ownership and tracking; wall time, and CPU time of all threads beside)
-  with the load average; overlay sheets of the
-  first :data:`HOT3D_SHEETS` clips go to the output folder.
+  with the load average; overlay sheets of the first :data:`HOT3D_SHEETS` clips go to the
+  output folder (``hot3d_clips/{clip}/overlays.jpg``), the Aria clip's to
+  ``aria_gen2_overlays.jpg``.
 """
 
 from __future__ import annotations
