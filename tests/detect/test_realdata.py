@@ -113,6 +113,7 @@ def test_real_report_reaches_the_issue_13_targets(tmp_path: Path) -> None:
              "hot3d_clips.ms_per_frame", "aria_gen2.ms_per_frame")
     assert [n for n in named if figure(rep, n) is None] == [], format_table(rep)
     assert len(rep["hot3d_clips"]["sheets"]) == 2 and all(Path(p).is_file() for p in rep["hot3d_clips"]["sheets"])
+    assert Path(rep["aria_gen2"]["sheet"]).is_file()
     assert set(rep["targets"]) == set(TARGETS)
     failed = [f"{n} = {t['value']} (must be {t['op']} {t['target']:g})" for n, t in rep["targets"].items()
               if t["passed"] is not True]
