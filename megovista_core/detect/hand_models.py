@@ -20,7 +20,6 @@ a path may be given.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,12 +39,13 @@ def mediapipe_model(name: str) -> Path:
     Raises:
         InputError: mediapipe is not installed or lacks the file.
     """
-    try:
-        import mediapipe
-    except ImportError as e:  # pragma: no cover - the detect extra installs it
-        raise InputError("the mediapipe backend needs the 'detect' extra (pip install megovista[detect])") from e
+    import importlib.util
+
+    spec = importlib.util.find_spec("mediapipe")   # its files, without importing it (slow)
+    if spec is None or not spec.submodule_search_locations:  # pragma: no cover - the detect extra installs it
+        raise InputError("the mediapipe backend needs the 'detect' extra (pip install megovista[detect])")
     sub = "palm_detection" if name.startswith("palm") else "hand_landmark"
-    p = Path(os.path.dirname(mediapipe.__file__)) / "modules" / sub / f"{name}.tflite"
+    p = Path(list(spec.submodule_search_locations)[0]) / "modules" / sub / f"{name}.tflite"
     if not p.is_file():
         raise InputError(f"{p} is missing: the installed mediapipe ships no {name} model (0.10.21 does)")
     return p

@@ -63,9 +63,11 @@ class MediaPipeParams(Params):
         min_tracking_confidence: landmark presence below which a track ends (and a new palm is
             not confirmed).
         max_hands: live tracks at most (the wearer's two hands and bystanders').
-        expected_hands: while fewer tracks live, the palm detector runs on every frame (the
-            wearer's two hands are in view most of the time).
-        palm_interval_s: otherwise it looks for new hands this often.
+        palm_interval_s: the palm detector sweeps every view (and one zoomed tile) this often.
+        expected_hands: while fewer tracks live, it also looks through ``palm_views_per_s``
+            views and tiles a second in between, in turn, frame by frame (the wearer's two
+            hands are in view most of the time, and a lost one is found again within a few
+            frames, whatever the frame rate).
         dorsal_weight: weight (log-odds) of the seen-from-behind chirality in handedness; 0
             leaves handedness to the network (photographs of palms).
         zoom_tiles: besides the views, one zoomed tile (0.6× the field) per palm run, in turn.
@@ -87,6 +89,7 @@ class MediaPipeParams(Params):
     min_tracking_confidence: float = 0.5
     max_hands: int = 4
     expected_hands: int = 2
+    palm_views_per_s: float = 60.0
     zoom_tiles: bool = True
     dorsal_weight: float = 3.0
     track_handedness: bool = False
@@ -247,6 +250,9 @@ class MediaPipeDetector:
         for v in self.views + self.tiles:
             v.maps(model)
         self._next_tile = 0
+        self._next_view = 0
+        self._credit = 0.0
+        self._last_ns: int | None = None
         self._tracks: list[_Track] = []
         self._last_palm_ns: int | None = None
         self._serial = 0
@@ -412,11 +418,27 @@ class MediaPipeDetector:
             hit = self.in_box(img, box)
             if hit is not None and not any(self._same_hand(hit[2], hit[3], t.uv, t.ok) for t in self._tracks):
                 self._tracks.append(self._new_track(*hit, index))
-        due = (len(self._tracks) < p.expected_hands or self._last_palm_ns is None
-               or timestamp_ns - self._last_palm_ns >= p.palm_interval_s * 1e9 or p.static_image_mode)
-        if due and len(self._tracks) < p.max_hands:
-            self._last_palm_ns = int(timestamp_ns)
-            self._find_new(img, index)
+        if len(self._tracks) < p.max_hands:
+            sweep = (p.static_image_mode or self._last_palm_ns is None
+                     or timestamp_ns - self._last_palm_ns >= p.palm_interval_s * 1e9)
+            if sweep:
+                self._last_palm_ns = int(timestamp_ns)
+                views = list(self.views)
+                if self.tiles:
+                    views.append(self.tiles[self._next_tile % len(self.tiles)])
+                    self._next_tile += 1
+                self._find_new(img, index, views)
+            elif len(self._tracks) < p.expected_hands:
+                dt = 0.0 if self._last_ns is None else max(0.0, (timestamp_ns - self._last_ns) * 1e-9)
+                self._credit = min(self._credit + p.palm_views_per_s * dt, 4.0)
+                cycle = self.views + self.tiles
+                k = min(int(self._credit), len(cycle))
+                if k:
+                    self._credit -= k
+                    views = [cycle[(self._next_view + j) % len(cycle)] for j in range(k)]
+                    self._next_view += k
+                    self._find_new(img, index, views)
+        self._last_ns = int(timestamp_ns)
         return [self._detection(tr) for tr in self._tracks]
 
     def _confirm(self, img: NDArray[np.uint8], crop: Crop) -> tuple[Crop, Landmarks, Array, NDArray[np.bool_]] | None:
@@ -462,15 +484,11 @@ class MediaPipeDetector:
                 best = hit
         return best
 
-    def _find_new(self, img: NDArray[np.uint8], index: int) -> None:
+    def _find_new(self, img: NDArray[np.uint8], index: int, views: list[PerspectiveView]) -> None:
         p = self.params
-        self.stats["palm_runs"] += 1
         found: list[tuple[float, PerspectiveView, Palm]] = []
-        views = list(self.views)
-        if self.tiles:
-            views.append(self.tiles[self._next_tile % len(self.tiles)])
-            self._next_tile += 1
         for view in views:
+            self.stats["palm_runs"] += 1
             v = view.render(img, self.model)
             if p.clahe:
                 v = equalize(v)
