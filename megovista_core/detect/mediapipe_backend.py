@@ -312,8 +312,10 @@ class MediaPipeDetector:
         uv, ok = crop.to_image(lm.uv, self.model)
         return lm, uv, ok & self.model.in_image(uv)
 
-    def _crop_from_landmarks(self, uv: Array, ok: NDArray[np.bool_]) -> Crop | None:
+    def _crop_from_landmarks(self, uv: Array, ok: NDArray[np.bool_], turn: Array | None = None) -> Crop | None:
         rays, valid = self.model.unproject(uv)
+        if turn is not None:
+            rays = rays @ np.asarray(turn, dtype=np.float64).T
         good = ok & valid
         sel = _PALM_SET[good[_PALM_SET]]
         if len(sel) < 5 or not good[0]:
@@ -369,7 +371,7 @@ class MediaPipeDetector:
         return _Track(crop, uv, ok, inside, lm.presence, e, e, 1, index)
 
     def detect(self, image: NDArray[np.uint8] | None, timestamp_ns: int = 0, index: int = 0,
-               seeds: list[Array] | None = None) -> list[HandDetection]:
+               seeds: list[Array] | None = None, turn: Array | None = None) -> list[HandDetection]:
         """Hands in one frame (frames in order unless ``static_image_mode``).
 
         Args:
@@ -379,6 +381,9 @@ class MediaPipeDetector:
             seeds: boxes ``(u0, v0, u1, v1)`` in this camera's pixels where a hand is expected
                 (another camera's hand carried over, a hand just lost): each one no live track
                 covers is tried with the landmark model before the palm detector.
+            turn: (3, 3) ``cam_now_from_cam_prev``, the camera's rotation since the previous
+                frame (:func:`~megovista_core.detect.head_motion.camera_turns`): each track's
+                crop is predicted from its landmarks turned by it.
 
         Returns:
             Detections in the camera's pixels.
@@ -393,7 +398,7 @@ class MediaPipeDetector:
         # 1. follow the live tracks
         kept: list[_Track] = []
         for tr in self._tracks:
-            crop = self._crop_from_landmarks(tr.uv, tr.ok)
+            crop = self._crop_from_landmarks(tr.uv, tr.ok, turn)
             if crop is None:
                 continue
             lm, uv, ok = self._landmark(img, crop)

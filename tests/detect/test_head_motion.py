@@ -1,0 +1,31 @@
+"""The camera's turn between frames from the gyroscope (megovista_core.detect.head_motion)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from megovista_core.detect.head_motion import camera_turns
+from megovista_core.geometry.so3 import so3_exp
+
+
+def test_a_steady_turn_rotates_world_directions_the_other_way() -> None:
+    frames = np.array([0, 50_000_000, 100_000_000], np.int64)          # 20 fps
+    imu_ns = np.arange(-10_000_000, 120_000_000, 2_000_000)            # 500 Hz
+    w_imu = np.tile([0.0, 1.0, 0.0], (len(imu_ns), 1))                 # 1 rad/s about the IMU's y
+    imu_from_cam = so3_exp(np.array([0.3, -0.2, 0.5]))
+    turns = camera_turns(frames, imu_ns, w_imu, imu_from_cam)
+    assert turns.shape == (3, 3, 3)
+    np.testing.assert_allclose(turns[0], np.eye(3))
+    # the camera turned by 0.05 rad about its own axis imu_from_cam^T · y: directions turn back
+    axis_cam = imu_from_cam.T @ np.array([0.0, 1.0, 0.0])
+    expect = so3_exp(-0.05 * axis_cam)
+    np.testing.assert_allclose(turns[1], expect, atol=1e-9)
+    np.testing.assert_allclose(turns[2], expect, atol=1e-9)
+    # a world-fixed direction straight ahead moves opposite the turn in the image
+    d = turns[1] @ np.array([0.0, 0.0, 1.0])
+    assert np.isclose(np.linalg.norm(d), 1.0) and not np.allclose(d, [0.0, 0.0, 1.0])
+
+
+def test_no_gyro_means_no_turn() -> None:
+    turns = camera_turns(np.array([0, 10, 20]), np.zeros(0, np.int64), np.zeros((0, 3)), np.eye(3))
+    np.testing.assert_allclose(turns, np.tile(np.eye(3), (3, 1, 1)))
