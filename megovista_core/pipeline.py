@@ -66,7 +66,9 @@ def run_local(recording: Path, root: Path, plan: Plan | None = None,
         cpus: the CPU budget (default: the machine's cores): stages whose dependencies are done
             run at the same time, each with a share of it and its threads capped at that share
             (:func:`megovista_core.scheduler.run_stages`); 1 runs them one after another here.
-            The folders and files do not depend on it.
+            The folders and files do not depend on it. With more than 1, a script that calls
+            this needs multiprocessing's ``if __name__ == "__main__":`` guard (the stage
+            processes import the main module).
 
     Returns:
         stage name -> its run, in plan order.
