@@ -37,8 +37,11 @@ class DetectionBackend(Protocol):
     name: str
     needs_images: bool
 
-    def detect(self, image: NDArray[np.uint8] | None, timestamp_ns: int, index: int) -> list[HandDetection]:
-        """Detections of MID frame ``index`` (captured at ``timestamp_ns``)."""
+    def detect(self, image: NDArray[np.uint8] | None, timestamp_ns: int, index: int,
+               turn: NDArray[np.float64] | None = None) -> list[HandDetection]:
+        """Detections of MID frame ``index`` (captured at ``timestamp_ns``); ``turn`` is the
+        camera's rotation since the previous frame where the IMU gives it (a tracking backend
+        predicts its crops with it; others ignore it)."""
         ...
 
     def close(self) -> None:
@@ -63,7 +66,8 @@ class ReplayDetector:
         self.path = Path(path)
         self.frames: list[FrameDetections] = read_detections(path, frame_timestamps_ns)
 
-    def detect(self, image: NDArray[np.uint8] | None, timestamp_ns: int, index: int) -> list[HandDetection]:
+    def detect(self, image: NDArray[np.uint8] | None, timestamp_ns: int, index: int,
+               turn: NDArray[np.float64] | None = None) -> list[HandDetection]:
         fr = self.frames[index]
         if fr.timestamp_ns != int(timestamp_ns):
             raise InputError(f"{self.path}: frame {index} is {fr.timestamp_ns}, the recording's is {timestamp_ns}",

@@ -148,7 +148,8 @@ class OnnxDetector:
         conf = np.where(ok & m.in_image(uv), best.score, 0.0)
         return np.concatenate([uv, conf[:, None]], 1)
 
-    def detect(self, image: NDArray[np.uint8] | None, timestamp_ns: int = 0, index: int = 0) -> list[HandDetection]:
+    def detect(self, image: NDArray[np.uint8] | None, timestamp_ns: int = 0, index: int = 0,
+               turn: NDArray[np.float64] | None = None) -> list[HandDetection]:
         """Hands in one MID image (MID fisheye pixels)."""
         if image is None:
             raise ValueError("the onnx backend needs the MID image")

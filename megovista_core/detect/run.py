@@ -36,7 +36,7 @@ from megovista_core.camera.pinhole import Pinhole
 from megovista_core.detect.detections import FrameDetections, write_frames
 from megovista_core.detect.overlay import OverlayParams, SheetCollector, write_sheet
 from megovista_core.detect.stage import (Camera, DetectParams, Frame, detect_frames, needs_images, recording_frames,
-                                         track_frames)
+                                         recording_turns, track_frames)
 from megovista_core.detect.track_finalize import TrackResult
 from megovista_core.errors import InputError
 from megovista_core.params import Params, bad
@@ -218,7 +218,8 @@ def run_detect(input_path: str | Path, out: str | Path, params: DetectRunParams 
             if params.with_sheet:
                 frames = sheet.watch(frames)
             raw, facts = detect_frames(frames, model, params.detect, user, progress,
-                                       frame_timestamps_ns=rec.frame_timestamps_ns, total=n)
+                                       frame_timestamps_ns=rec.frame_timestamps_ns, total=n,
+                                       turns=recording_turns(rec) if needs_images(params.detect, user) else None)
         source: dict[str, Any] = {"kind": "recording", "camera": "mid"}
     else:
         if params.detect.backend.backend == "replay" or (params.detect.backend.backend == "auto"

@@ -93,9 +93,22 @@ def recording_frames(rec: Recording, images: bool = True, stop: int | None = Non
             yield int(t), i, None
 
 
+def recording_turns(rec: Recording) -> NDArray[np.float64] | None:
+    """MID's rotation between consecutive frames from the recording's gyroscope (None without
+    an IMU or its extrinsics)."""
+    from megovista_core.detect.head_motion import camera_turns
+
+    imu, calib = rec.imu(), rec.calibration
+    if imu is None or calib.imu_from_rig is None or len(imu) < 2:
+        return None
+    return camera_turns(rec.frame_timestamps_ns, imu.timestamps_ns + int(calib.time_offset_ns),
+                        imu.angular_velocity, calib.imu_from_rig.R)
+
+
 def detect_frames(frames: Iterable[Frame], model: Camera, params: DetectParams, user: dict[str, Path],
                   progress: Progress, *, frame_timestamps_ns: NDArray[np.int64] | None = None,
-                  total: int | None = None) -> tuple[list[FrameDetections], dict]:
+                  total: int | None = None, turns: NDArray[np.float64] | None = None
+                  ) -> tuple[list[FrameDetections], dict]:
     """Run the backend over a sequence of frames (a recording's MID frames, a video's frames).
 
     Args:
@@ -108,6 +121,8 @@ def detect_frames(frames: Iterable[Frame], model: Camera, params: DetectParams, 
         frame_timestamps_ns: (F,) every frame's timestamp, for the replay backend (which
             checks its file against them); None where replay is not possible.
         total: the number of frames, for progress only.
+        turns: (F, 3, 3) the camera's rotation since the previous frame, by frame index
+            (:func:`~megovista_core.detect.head_motion.camera_turns`), or None without an IMU.
 
     Returns:
         (frames, facts): the raw detections per frame and a summary (backend, frames,
@@ -119,7 +134,8 @@ def detect_frames(frames: Iterable[Frame], model: Camera, params: DetectParams, 
     t0 = time.perf_counter()
     try:
         for t, i, image in frames:
-            out.append(FrameDetections(int(t), backend.detect(image, int(t), int(i))))
+            turn = None if turns is None or i >= len(turns) else turns[i]
+            out.append(FrameDetections(int(t), backend.detect(image, int(t), int(i), turn=turn)))
             if total and i % 10 == 0:
                 progress(0.9 * (i + 1) / total, f"frame {i + 1}/{total}")
     finally:
@@ -151,6 +167,7 @@ def track_frames(frames: list[FrameDetections], model: Camera, fps: float, param
         "wearer_right_frames": sum(any(h.owner == "wearer" and h.handedness == "right" for h in fr.hands)
                                    for fr in result.frames),
         "demoted_by_one_per_side": result.n_demoted, "side_swapped": result.n_side_swapped,
+        "wearer_fragments": result.wearer_fragments,
     })
     return result, summary
 
@@ -163,9 +180,10 @@ def run(params: DetectParams, inputs: StageInputs, workdir: Path, progress: Prog
     with Recording(inputs.recording) as rec:
         model = rec.calibration.mid.model
         fps = rec.fps
-        frames, facts = detect_frames(recording_frames(rec, needs_images(params, inputs.user)), model, params,
+        images = needs_images(params, inputs.user)
+        frames, facts = detect_frames(recording_frames(rec, images), model, params,
                                       inputs.user, progress, frame_timestamps_ns=rec.frame_timestamps_ns,
-                                      total=rec.num_frames)
+                                      total=rec.num_frames, turns=recording_turns(rec) if images else None)
     progress(0.9, "ownership and tracking")
     result, summary = track_frames(frames, model, fps, params.frontend, facts)
     write_frames(workdir / TRACKS_FILE, result.frames, with_tracking=True)

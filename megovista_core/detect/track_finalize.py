@@ -16,7 +16,7 @@ Works on the track ids of :func:`megovista_core.detect.tracker.associate`:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from itertools import combinations
 from typing import Sequence
 
@@ -44,6 +44,8 @@ class TrackResult:
         n_demoted: wearer hands made ``other`` by the one-per-side rule.
         n_side_swapped: wearer hands moved to the free side by that rule.
         n_spikes_moved: detections moved off a track they had jumped onto for one frame.
+        wearer_fragments: side -> tracker tracks joined into the wearer's one track of that
+            side (:func:`one_track_per_hand`).
     """
 
     frames: list[FrameDetections]
@@ -54,6 +56,7 @@ class TrackResult:
     n_demoted: int
     n_side_swapped: int
     n_spikes_moved: int = 0
+    wearer_fragments: dict[str, int] = field(default_factory=lambda: {"left": 0, "right": 0})
 
 
 def _interpolate(a: HandDetection, b: HandDetection, alpha: float, track: int, owner: str,
@@ -192,10 +195,9 @@ def split_by_handedness(frames: Sequence[FrameDetections], track_ids: list[list[
 
 def place_sides(frames: list[FrameDetections], hand_of: dict[int, str], margin_of: dict[int, float],
                 params: TrackerParams) -> int:
-    """Two wearer tracks that share frames and claim one side: the less certain one takes the
-    other side when it lies on that side of the other in the image (a left hand left of the
-    right one) and its vote margin is below ``placed_handedness``. Changes ``frames`` and
-    ``hand_of`` in place.
+    """Two wearer tracks that share frames and claim one side: the one lying on the free side
+    of the other in the image (a left hand left of the right one) takes that side when its
+    vote margin is below ``placed_handedness``. Changes ``frames`` and ``hand_of`` in place.
 
     Returns:
         The number of detections whose handedness changed.
@@ -212,12 +214,13 @@ def place_sides(frames: list[FrameDetections], hand_of: dict[int, str], margin_o
         shared = wrist_u[a].keys() & wrist_u[b].keys()
         if len(shared) < params.min_wearer_frames:
             continue
-        weak, strong = (a, b) if margin_of[a] <= margin_of[b] else (b, a)
-        other = "left" if hand_of[weak] == "right" else "right"
-        du = float(np.mean([wrist_u[weak][f] - wrist_u[strong][f] for f in shared]))
-        if (du < 0) == (other == "left") and margin_of[weak] < params.placed_handedness:
-            hand_of[weak] = other
-            flipped.add(weak)
+        other = "left" if hand_of[a] == "right" else "right"
+        du = float(np.mean([wrist_u[a][f] - wrist_u[b][f] for f in shared]))   # a right of b: > 0
+        # the one lying on the free side's side of the other may take it, if its vote is weak
+        mover = a if (du < 0) == (other == "left") else b
+        if margin_of[mover] < params.placed_handedness:
+            hand_of[mover] = other
+            flipped.add(mover)
     n = 0
     for fr in frames:
         for h in fr.hands:
@@ -225,6 +228,30 @@ def place_sides(frames: list[FrameDetections], hand_of: dict[int, str], margin_o
                 h.handedness = hand_of[h.track]
                 n += 1
     return n
+
+
+def one_track_per_hand(frames: list[FrameDetections], hand_of: dict[int, str], margin_of: dict[int, float],
+                       first_id: int) -> dict[str, int]:
+    """The wearer has one left and one right hand: every wearer-left detection gets one track
+    id (``first_id``) and every wearer-right one the next, whatever fragments the tracker made
+    of them (a hand lost for longer than a gap, or a track split where its handedness
+    changed). Ids stay unique per frame (at most one wearer hand per side); others keep theirs.
+
+    Returns:
+        side -> how many tracker fragments the side's track joined.
+    """
+    ids = {"left": first_id, "right": first_id + 1}
+    joined: dict[str, set[int]] = {"left": set(), "right": set()}
+    for fr in frames:
+        for h in fr.hands:
+            if h.owner == "wearer":
+                joined[h.handedness].add(h.track)
+                h.track = ids[h.handedness]
+    for side, t in ids.items():
+        if joined[side]:
+            hand_of[t] = side
+            margin_of[t] = min(margin_of.get(k, 1.0) for k in joined[side])
+    return {side: len(v) for side, v in joined.items()}
 
 
 def finalize(frames: Sequence[FrameDetections], track_ids: list[list[int]], features: Sequence[DetectionFeatures],
@@ -294,7 +321,11 @@ def finalize(frames: Sequence[FrameDetections], track_ids: list[list[int]], feat
                 else:
                     h.owner = "other"
                     n_demoted += 1
-    return TrackResult(out, hand_of, margin_of, len(members), n_filled, n_demoted, n_swapped, n_moved)
+    fragments = {"left": 0, "right": 0}
+    if params.one_track_per_wearer_hand:
+        fragments = one_track_per_hand(out, hand_of, margin_of, max(members, default=-1) + 1)
+    return TrackResult(out, hand_of, margin_of, len(members), n_filled, n_demoted, n_swapped, n_moved,
+                       fragments)
 
 
-__all__ = ["TrackResult", "finalize", "place_sides", "repair_spikes", "split_by_handedness"]
+__all__ = ["TrackResult", "finalize", "one_track_per_hand", "place_sides", "repair_spikes", "split_by_handedness"]

@@ -41,9 +41,11 @@ class TrackerParams(Params):
         velocity_gain: weight of the newest measured velocity in the track's estimate.
         fill_gap_s: gaps up to this long between detections of one owner are interpolated.
         weak_handedness: a vote margin (|Σ±score| / Σscore) below this is weak.
-        placed_handedness: when two wearer hands claim one side, the one with the smaller
-            margin takes the free side if its margin is below this and it lies on that side
-            of the other (a left hand left of the right one, in the image).
+        placed_handedness: when two wearer hands claim one side, the one lying on the free
+            side of the other (a left hand left of the right one, in the image) takes that side
+            if its vote margin is below this.
+        one_track_per_wearer_hand: give all of the wearer's left-hand detections one track id
+            and all right-hand ones another (the tracker's fragments are counted in the summary).
         w_forearm: cost per π of angle between the track's and the detection's 3D forearm
             direction (two hands that touch point different ways).
         w_owner: cost of a wearer log-odds difference of 10 (a touching bystander's hand
@@ -71,6 +73,7 @@ class TrackerParams(Params):
     fill_gap_s: float = 0.25
     weak_handedness: float = 0.3
     placed_handedness: float = 0.7
+    one_track_per_wearer_hand: bool = True
     w_forearm: float = 0.8
     w_owner: float = 0.5
     handedness_evidence: float = 2.9

@@ -29,3 +29,25 @@ def test_a_steady_turn_rotates_world_directions_the_other_way() -> None:
 def test_no_gyro_means_no_turn() -> None:
     turns = camera_turns(np.array([0, 10, 20]), np.zeros(0, np.int64), np.zeros((0, 3)), np.eye(3))
     np.testing.assert_allclose(turns, np.tile(np.eye(3), (3, 1, 1)))
+
+
+def test_the_recordings_gyroscope_gives_the_true_turn_of_mid(tiny_episode) -> None:
+    """On a simulated recording: MID's turn between frames from its IMU against the truth."""
+    from megovista_core.detect.stage import recording_turns
+    from megovista_core.labels.trajectory import read_tum
+    from megovista_core.recording.reader import Recording
+
+    with Recording(tiny_episode / "recording.mcap") as rec:
+        turns = recording_turns(rec)
+        ts = rec.frame_timestamps_ns
+    assert turns is not None and turns.shape == (len(ts), 3, 3)
+    truth = read_tum(tiny_episode / "truth" / "world_from_rig.tum")
+    assert np.array_equal(truth.timestamps_ns, ts)
+    errs, turned = [], []
+    for f in range(1, len(ts)):
+        expect = truth.R[f].T @ truth.R[f - 1]                       # rig_now_from_rig_prev
+        errs.append(np.degrees(np.arccos(np.clip((np.trace(expect.T @ turns[f]) - 1) / 2, -1, 1))))
+        turned.append(np.degrees(np.arccos(np.clip((np.trace(expect) - 1) / 2, -1, 1))))
+    # the head turns by a fraction of a degree to degrees per frame; the gyro's answer is far closer
+    assert np.median(turned) > 0.1
+    assert np.median(errs) < 0.1 * np.median(turned), (np.median(errs), np.median(turned))
