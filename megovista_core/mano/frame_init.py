@@ -24,7 +24,9 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
+import torch
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from megovista_core.camera.rig import RigCalibration
 from megovista_core.detect.detections import FrameDetections
@@ -35,7 +37,7 @@ from megovista_core.mano.lifting import lift_hand_pose
 from megovista_core.mano.optimise.observations import HandInit
 from megovista_core.mano.palm_pose import PALM_JOINTS, palm_poses
 from megovista_core.mano.skeleton import OPENPOSE_FROM_MANO21
-from megovista_core.params import Params
+from megovista_core.params import Params, bad
 
 Array = NDArray[np.float64]
 RANGE_NONE, RANGE_SIZE, RANGE_DEPTH = 0, 1, 2
@@ -75,6 +77,9 @@ class InitParams(Params):
         use_filled: also initialise hands the tracker interpolated.
         retry: refit rejected hands once from more starts (relaxed fingers too) with twice
             the iterations.
+        threads: torch (intra-op) and BLAS threads of the fits (0: leave them as they are).
+            Thousands of small fits: a second thread only adds synchronisation (12 s, 400²
+            episode: 26 s CPU with one, 34 s with two).
     """
 
     fit: FitParams = field(default_factory=FitParams)
@@ -83,6 +88,11 @@ class InitParams(Params):
     max_residual_fraction: float = 0.06
     use_filled: bool = True
     retry: bool = True
+    threads: int = 1
+
+    def validate(self) -> None:
+        if self.threads < 0:
+            raise bad("threads", "must be >= 0 (0: leave them as they are)")
 
 
 def _empty(side: str, ts: NDArray[np.int64], source: str) -> HandInit:
@@ -109,7 +119,23 @@ def init_frames(tracks: Sequence[FrameDetections], wrist_ranges: WristRanges | M
 
     Returns:
         ``{"left": HandInit, "right": HandInit}``.
+
+    The fits run with ``params.threads`` torch and BLAS threads (see :class:`InitParams`).
     """
+    old = torch.get_num_threads()
+    if params.threads > 0:
+        torch.set_num_threads(params.threads)
+    try:
+        with threadpool_limits(params.threads if params.threads > 0 else None):
+            return _init_frames(tracks, wrist_ranges, calibration, layers, params)
+    finally:
+        torch.set_num_threads(old)
+
+
+def _init_frames(tracks: Sequence[FrameDetections], wrist_ranges: WristRanges | Mapping | None,
+                 calibration: RigCalibration, layers: Mapping[str, HandLayer] | None = None,
+                 params: InitParams = InitParams()) -> dict[str, HandInit]:
+    """The body of :func:`init_frames`."""
     model = calibration.mid.model
     ts = np.array([fr.timestamp_ns for fr in tracks], dtype=np.int64)
     layers = dict(layers or {})
