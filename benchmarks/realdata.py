@@ -33,8 +33,8 @@ must-reach column of issue 13 that the printed table and the real-data test both
   refitted to KB4 (:func:`fit_kb4`) and the backend runs in video mode (tracking, each
   camera's frames in order, the cameras in lockstep) on the raw fisheye frames; its hands are compared with the
   on-device hand tracker's 21 landmarks projected into the same camera (a reference, not
-  ground truth): matched hands, mean keypoint distance and PCK@0.1 of the reference's box; where
-  the backend takes seeds, each camera is also handed the boxes the other cameras' hands
+  ground truth): matched hands, mean keypoint distance and PCK@0.1 of the reference's box;
+  each camera is also handed the boxes the other cameras' hands
   carry into it (cross-camera seeding; the figures without it beside, ``without_seeds``).
   A reference hand whose landmarks' centroid lies more than :data:`RIM_DEG` (70°) off the
   camera's optical axis is a *rim* hand — beyond the field the views cover, on the lens rim —
@@ -57,7 +57,6 @@ must-reach column of issue 13 that the printed table and the real-data test both
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import tempfile
@@ -94,13 +93,6 @@ TARGETS: dict[str, tuple[str, float]] = {
     "hot3d_clips.two_hands_fraction": (">=", 0.75),
     "hot3d_clips.tracks_per_hand_max": ("<=", 2),
 }
-
-
-def mediapipe_params(**settings: Any) -> MediaPipeParams:
-    """:class:`MediaPipeParams` with those of ``settings`` the backend has (the backend's
-    settings change as it evolves; the report keeps running)."""
-    names = {f.name for f in dataclasses.fields(MediaPipeParams)}
-    return MediaPipeParams(**{k: v for k, v in settings.items() if k in names})
 
 
 @dataclass
@@ -334,7 +326,7 @@ def coco_recall(folder: Path) -> dict[str, Any]:
                 x, y, w, h = a[f"{s}hand_box"]
                 boxes.setdefault(a["image_id"], []).append(np.array([x, y, x + w, y + h]))
     res: dict[str, Any] = {"boxes": sum(len(v) for v in boxes.values())}
-    with PerspectiveLandmarker(mediapipe_params(min_detection_confidence=0.3), max_hands=8) as lm:
+    with PerspectiveLandmarker(MediaPipeParams(min_detection_confidence=0.3), max_hands=8) as lm:
         for mode in ("full", "tiles128_zoom3"):
             tp = npred = 0
             for iid, bs in boxes.items():
@@ -422,28 +414,16 @@ ARIA_LAYOUT = ViewLayout(directions_deg=((0.0, 0.0), (-45.0, 35.0), (45.0, 35.0)
                          size=320)
 
 
-def _detect_takes_seeds() -> bool:
-    """Whether the backend's ``detect`` takes ``seeds`` (boxes carried from another camera)."""
-    import inspect
-
-    try:
-        import megovista_core.detect.cross_camera  # noqa: F401
-    except ImportError:
-        return False
-    return "seeds" in inspect.signature(MediaPipeDetector.detect).parameters
-
-
 def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-front-right",
                                                         "slam-side-left", "slam-side-right"),
               layout: ViewLayout = ARIA_LAYOUT, clahe: bool = False, static_image_mode: bool = False,
-              rim_deg: float = RIM_DEG, sheet: Path | None = None, cross_camera: bool | None = None) -> dict[str, Any]:
+              rim_deg: float = RIM_DEG, sheet: Path | None = None, cross_camera: bool = True) -> dict[str, Any]:
     """The backend on Aria Gen2 SLAM fisheye frames against the on-device hand tracker.
 
     Video mode by default (``static_image_mode=False``: one detector per camera, its frames in
     order; the cameras advance in lockstep). The SLAM cameras look forward and sideways rather
     than down: ``ARIA_LAYOUT`` adds a view straight down to the default three (where the
-    backend still takes a layout). With ``cross_camera`` (default: when the backend takes
-    seeds) each camera's detector is also given the boxes where the other cameras' latest
+    backend still takes a layout). With ``cross_camera`` each camera's detector is also given the boxes where the other cameras' latest
     hands land in it (:func:`~megovista_core.detect.cross_camera.carry_box`, the calibrated
     extrinsics, a wearer's reach ranges). A reference hand whose landmark centroid lies more
     than ``rim_deg`` off the camera's axis is a rim hand (see the module docstring). With
@@ -455,7 +435,7 @@ def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-fr
     from megovista_core.detect.detections import HandDetection
     from megovista_core.detect.overlay import COLOURS, UNOWNED, contact_sheet, draw_hands, write_sheet
 
-    seeded = _detect_takes_seeds() if cross_camera is None else cross_camera
+    seeded = cross_camera
     p = data_provider.create_vrs_data_provider(str(vrs))
     dc = p.get_device_calibration()
     hand_sid = StreamId("371-1")
@@ -469,7 +449,7 @@ def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-fr
     # Counters over all reference hands and over those off the rim.
     tot = {"ref": 0, "found": 0, "pck_c": 0, "pck_n": 0}
     core = {"ref": 0, "found": 0, "pck_c": 0, "pck_n": 0}
-    params = mediapipe_params(layout=layout, static_image_mode=static_image_mode, clahe=clahe,
+    params = MediaPipeParams(layout=layout, static_image_mode=static_image_mode, clahe=clahe,
                               min_detection_confidence=0.3)
     tiles: list[tuple[str, NDArray[np.uint8]]] = []
     rig: dict[str, dict[str, Any]] = {}
@@ -508,8 +488,7 @@ def aria_eval(vrs: Path, cameras: tuple[str, ...] = ("slam-front-left", "slam-fr
                         for h in o["last"]:
                             seeds += carry_box(h.keypoints[:, :2], h.keypoints[:, 2] > 0, o["model"], model, b_from_a)
                 t0 = time.perf_counter()
-                hands = (c["det"].detect(frame, int(t_ns), i, seeds=seeds) if seeded
-                         else c["det"].detect(frame, int(t_ns), i))
+                hands = c["det"].detect(frame, int(t_ns), i, seeds=seeds)
                 times.append(time.perf_counter() - t0)
                 c["last"] = hands
                 k = int(np.argmin(np.abs(hand_ts - t_ns)))
@@ -743,7 +722,7 @@ def run_all(root: Path, out: Path | None = None, hot3d_max_clips: int | None = N
         mm = root / MMPOSE
         sets = (("freihand", "freihand", "test_freihand.json"), ("panoptic", "panoptic", "test_panoptic.json"),
                 ("onehand10k", "onehand10k", "test_onehand10k.json"), ("interhand", "interhand2.6m", None))
-        with PerspectiveLandmarker(mediapipe_params(min_detection_confidence=0.3), max_hands=2) as lm:
+        with PerspectiveLandmarker(MediaPipeParams(min_detection_confidence=0.3), max_hands=2) as lm:
             for name, sub, js in sets:
                 folder = mm / sub
                 if not folder.is_dir():
@@ -759,7 +738,7 @@ def run_all(root: Path, out: Path | None = None, hot3d_max_clips: int | None = N
                 if (mm / sub).is_dir():
                     rep[name]["fisheye"] = fisheye_protocol(
                         load_coco_hands(mm / sub, js), fish,
-                        mediapipe_params(static_image_mode=True, min_detection_confidence=0.3),
+                        MediaPipeParams(static_image_mode=True, min_detection_confidence=0.3),
                         [(0.0, 0.3, 1.0), (-0.6, 0.5, 0.8)], 60.0)
         rep["coco_wholebody"] = coco_recall(mm / "coco") if (mm / "coco").is_dir() else _absent(mm / "coco")
         vrs = root / ARIA_GEN2
@@ -771,10 +750,9 @@ def run_all(root: Path, out: Path | None = None, hot3d_max_clips: int | None = N
             out_dir.mkdir(parents=True, exist_ok=True)
             if vrs.is_file():
                 rep["aria_gen2"] = aria_eval(vrs, sheet=out_dir / "aria_gen2_overlays.jpg")
-                if rep["aria_gen2"]["cross_camera_seeds"]:
-                    plain = aria_eval(vrs, cross_camera=False)
-                    rep["aria_gen2"]["without_seeds"] = {k: plain[k] for k in (
-                        "matched", "pck_0_1", "matched_without_rim", "pck_0_1_without_rim", "ms_per_frame")}
+                plain = aria_eval(vrs, cross_camera=False)
+                rep["aria_gen2"]["without_seeds"] = {k: plain[k] for k in (
+                    "matched", "pck_0_1", "matched_without_rim", "pck_0_1_without_rim", "ms_per_frame")}
             else:
                 rep["aria_gen2"] = _absent(vrs)
         clips = root / HOT3D_CLIPS
