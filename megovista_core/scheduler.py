@@ -5,16 +5,18 @@ every stage whose dependencies are done while the budget has CPUs left, giving e
 it; a stage that runs alone runs in this process with the whole budget, stages that run at the
 same time each run in a process of their own (:class:`StageProcess`), so each gets its own thread
 limits, CPU time and decode counter. The processes fork from a ``forkserver`` that imported the
-stage modules once (torch alone takes seconds to import; ``spawn`` where there is no forkserver). The stages are CPU-bound Python,
-OpenCV, pycolmap and torch code: a process's BLAS/OpenMP pools, OpenCV's pool and torch's
-intra-op threads are capped at its share (:func:`limit_threads`), so the stages together never
-ask for more threads than the budget from those pools (a stage's own worker threads — the head's
-``threads`` parameter — are its parameters and stay as they are: they are part of its key).
+stage modules once (torch alone takes seconds to import; ``spawn`` where there is no
+forkserver). The stages are CPU-bound Python, OpenCV, pycolmap and torch code: a process's
+BLAS/OpenMP pools, OpenCV's pool and torch's intra-op threads are capped at its share
+(:func:`limit_threads`). A stage's own worker threads are its parameters and stay as they are
+(they are part of its key): the head's ``threads`` pools, and pycolmap's mapper and bundle
+adjustment, which size their Ceres pools from the machine's cores (``-1``).
 
 With a budget of 1 the stages run one after another in plan order in this process, as the
-runner always did. The results do not depend on the budget: the same folders under the same
-keys, the same files (a stage's numbers do not depend on its thread counts; the concurrency
-test checks the published labels byte for byte).
+runner always did. The budget changes no folder, key or file of a stage whose numbers do not
+depend on thread counts (the concurrency test checks the published labels byte for byte);
+pycolmap's multi-threaded bundle adjustment is not bitwise repeatable from run to run on long
+episodes, whatever the budget (docs/speed_2026-12-22.md).
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from megovista_core.stage import (BUILTIN_STAGE_MODULES, StageInputs, StageRun, 
                                   run_stage)
 
 # Read by OpenMP (torch, OpenCV builds with OpenMP), OpenBLAS, MKL, numexpr and Accelerate when
-# they load; set before a stage process imports them, and enforced again at run time.
+# they load (a library a stage loads later); those already loaded are capped at run time.
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
               "VECLIB_MAXIMUM_THREADS")
 _POLL_S = 0.2
