@@ -213,6 +213,9 @@ class Crop:
 
 @dataclass
 class _Track:
+    """A live hand: its last crop and landmarks (camera pixels, validity, inside the crop), its
+    presence, and its handedness log-odds summed over its frames and of the last frame."""
+
     crop: Crop
     uv: Array
     ok: NDArray[np.bool_]
@@ -221,7 +224,6 @@ class _Track:
     right_evidence: float
     last_evidence: float
     frames: int
-    born: int
 
 
 class MediaPipeDetector:
@@ -255,7 +257,6 @@ class MediaPipeDetector:
         self._last_ns: int | None = None
         self._tracks: list[_Track] = []
         self._last_palm_ns: int | None = None
-        self._serial = 0
         self.stats = {"frames": 0, "palm_runs": 0, "landmark_runs": 0}
 
     def _palm_views(self) -> tuple[list[PerspectiveView], list[PerspectiveView]]:
@@ -364,11 +365,10 @@ class MediaPipeDetector:
         cross = (v1[0] * v2[1] - v1[1] * v2[0]) / max(float(np.linalg.norm(v1) * np.linalg.norm(v2)), 1e-9)
         return float(np.log(q / (1 - q))) + self.params.dorsal_weight * cross
 
-    def _new_track(self, crop: Crop, lm: Landmarks, uv: Array, ok: NDArray[np.bool_], index: int) -> _Track:
+    def _new_track(self, crop: Crop, lm: Landmarks, uv: Array, ok: NDArray[np.bool_]) -> _Track:
         inside = np.all((lm.uv >= -0.5) & (lm.uv < LANDMARK_SIZE - 0.5), axis=1)
-        self._serial += 1
         e = self._right_evidence(lm)
-        return _Track(crop, uv, ok, inside, lm.presence, e, e, 1, index)
+        return _Track(crop, uv, ok, inside, lm.presence, e, e, 1)
 
     def detect(self, image: NDArray[np.uint8] | None, timestamp_ns: int = 0, index: int = 0,
                seeds: list[Array] | None = None, turn: Array | None = None) -> list[HandDetection]:
@@ -422,7 +422,7 @@ class MediaPipeDetector:
                 continue
             hit = self.in_box(img, box)
             if hit is not None and not any(self._same_hand(hit[2], hit[3], t.uv, t.ok) for t in self._tracks):
-                self._tracks.append(self._new_track(*hit, index))
+                self._tracks.append(self._new_track(*hit))
         if len(self._tracks) < p.max_hands:
             sweep = (p.static_image_mode or self._last_palm_ns is None
                      or timestamp_ns - self._last_palm_ns >= p.palm_interval_s * 1e9)
@@ -432,7 +432,7 @@ class MediaPipeDetector:
                 if self.tiles:
                     views.append(self.tiles[self._next_tile % len(self.tiles)])
                     self._next_tile += 1
-                self._find_new(img, index, views)
+                self._find_new(img, views)
             elif len(self._tracks) < p.expected_hands:
                 dt = 0.0 if self._last_ns is None else max(0.0, (timestamp_ns - self._last_ns) * 1e-9)
                 self._credit = min(self._credit + p.palm_views_per_s * dt, 4.0)
@@ -442,7 +442,7 @@ class MediaPipeDetector:
                     self._credit -= k
                     views = [cycle[(self._next_view + j) % len(cycle)] for j in range(k)]
                     self._next_view += k
-                    self._find_new(img, index, views)
+                    self._find_new(img, views)
         self._last_ns = int(timestamp_ns)
         return [self._detection(tr) for tr in self._tracks]
 
@@ -489,7 +489,7 @@ class MediaPipeDetector:
                 best = hit
         return best
 
-    def _find_new(self, img: NDArray[np.uint8], index: int, views: list[PerspectiveView]) -> None:
+    def _find_new(self, img: NDArray[np.uint8], views: list[PerspectiveView]) -> None:
         p = self.params
         found: list[tuple[float, PerspectiveView, Palm]] = []
         for view in views:
@@ -509,7 +509,7 @@ class MediaPipeDetector:
             hit = self._confirm(img, self._crop_from_palm(view, palm))
             if hit is None or any(self._same_hand(hit[2], hit[3], t.uv, t.ok) for t in self._tracks):
                 continue
-            self._tracks.append(self._new_track(*hit, index))
+            self._tracks.append(self._new_track(*hit))
 
     def _detection(self, tr: _Track) -> HandDetection:
         m = self.model

@@ -143,6 +143,8 @@ def detect_frames(frames: Iterable[Frame], model: Camera, params: DetectParams, 
     wall = time.perf_counter() - t0
     facts = {"backend": backend.name, "frames": len(out),
              "detect_ms_per_frame": round(1e3 * wall / max(len(out), 1), 2)}
+    if hasattr(backend, "stats"):
+        facts["network_runs"] = dict(backend.stats)   # palm and landmark passes (mediapipe)
     return out, facts
 
 
