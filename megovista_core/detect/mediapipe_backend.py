@@ -9,21 +9,27 @@ Per frame, in order:
 
 1. **Follow every live track.** Its crop is predicted from its previous landmarks as
    MediaPipe predicts it (the box of the palm and knuckle landmarks, turned so the wrist →
-   middle-knuckle direction points up, doubled and shifted towards the fingers), but as a
-   perspective view of the camera (:class:`Crop`): an upright, undistorted 224² patch sampled
-   straight from the fisheye at the lens' own resolution, wherever the hand is in the field.
+   middle-knuckle direction points up, doubled and shifted towards the fingers), the rays first
+   turned by the camera's rotation since the last frame where the gyroscope gives it, and
+   taken as a perspective view of the camera (:class:`Crop`): an upright, undistorted 224²
+   patch sampled straight from the fisheye at the lens' own resolution, wherever the hand is.
    The landmark model alone answers for it: landmarks, presence, handedness. A track whose
    presence falls below ``min_tracking_confidence`` ends.
-2. **Find new hands only now and then.** The palm detector runs on virtual views of the lower
-   and central field (:func:`~megovista_core.camera.views.lower_field_views`, 192² each, or one
-   view of a whole pinhole image) when no track is live or every ``palm_interval_s``; a palm
-   not on a live track's hand starts a track once the landmark model confirms it.
+2. **Seeds, then new hands.** Boxes handed in (another camera's hands carried over,
+   :mod:`~megovista_core.detect.cross_camera`) are tried with the landmark model alone. The
+   palm detector looks through virtual views of the lower and central field
+   (:func:`~megovista_core.camera.views.lower_field_views`, 192² each, or one view of a whole
+   pinhole image) and zoomed tiles: all views every ``palm_interval_s``, and while fewer than
+   ``expected_hands`` tracks live, ``palm_views_per_s`` views a second in turn. A palm not on a
+   live track's hand starts a track once the landmark model confirms it.
 3. Tracks that converge on one hand are merged (the older one stays); at most ``max_hands``.
 
 Keypoints come back through the same rays into the camera's pixels; a hand's ``score`` is its
 presence, each keypoint's confidence that score (halved outside the crop, zero outside the
-image or lens). Handedness is the track's mean of the per-frame probability. In
-``static_image_mode`` (photographs) every call starts afresh and runs the palm detector.
+image or lens). A hand's handedness is that frame's evidence — the network's probability plus
+the seen-from-behind chirality of the knuckles (:meth:`MediaPipeDetector._right_evidence`) —
+and the tracker's vote along the track decides it. In ``static_image_mode`` (photographs)
+every call starts afresh and runs the palm detector.
 The camera may be any model with the KB interface (``project``, ``unproject``, ``in_image``):
 a recording's :class:`~megovista_core.camera.kannala_brandt.KannalaBrandt` or a
 :class:`~megovista_core.camera.pinhole.Pinhole` for plain video and photographs.
@@ -70,6 +76,8 @@ class MediaPipeParams(Params):
             frames, whatever the frame rate).
         dorsal_weight: weight (log-odds) of the seen-from-behind chirality in handedness; 0
             leaves handedness to the network (photographs of palms).
+        track_handedness: report each hand with its track's summed evidence so far instead of
+            the frame's own (the tracker votes along the track either way).
         zoom_tiles: besides the views, one zoomed tile (0.6× the field) per palm run, in turn.
         palm_rotations_deg: the views are also seen turned by these angles (the palm detector
             misses hands that enter the image sideways).
