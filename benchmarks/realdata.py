@@ -143,11 +143,11 @@ def crop_protocol(items: list[Labelled], landmarker: Callable[[NDArray[np.uint8]
         landmarker: an ordinary-image landmarker (:class:`PerspectiveLandmarker`).
         scale: the crop's side in units of the box's longer side.
         size: the crop is resampled to this many pixels a side.
-        top_down: give the landmarker the label's box (``landmarker.in_box(crop, box)``: the
-            landmark model alone, the field's top-down protocol) instead of letting it find
-            the hand in the crop.
+        top_down: also score the label's box given (``landmarker.in_box(crop, box)`` beside
+            the hands found centred on it: the field's top-down protocol); its figures are
+            returned with the detector's own under ``detect_in_crop`` (one pass over the crops).
     """
-    correct = total = found = c2 = 0
+    tallies = {"detect": _Tally(), "box": _Tally()}
     for gt in items:
         img = cv2.imread(str(gt.image))
         x, y, w, h = gt.box
@@ -156,25 +156,48 @@ def crop_protocol(items: list[Labelled], landmarker: Callable[[NDArray[np.uint8]
         x0, y0 = c - s / 2
         M = np.array([[size / s, 0, -x0 * size / s], [0, size / s, -y0 * size / s]])
         crop = cv2.warpAffine(img, M, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        back = lambda hands: [ViewHand((hd.uv + 0.5) * s / size + np.array([x0, y0]) - 0.5,  # noqa: E731
+                                       hd.handedness, hd.score) for hd in hands]
         hands = landmarker(crop)
+        tallies["detect"].add(_closest(back(hands), gt), gt)
         if top_down:
             # the hands found whose keypoints centre on the box, and the landmark model given the
             # box; the most present one (no label chooses)
             half = 0.5 * np.array([w, h]) * size / s
             box = np.concatenate([size / 2 - half, size / 2 + half])
-            hands = [hd for hd in hands if _centred_in(hd.uv, box)]
+            cands = [hd for hd in hands if _centred_in(hd.uv, box)]
             hit = landmarker.in_box(crop, box)  # type: ignore[attr-defined]
-            hands = sorted(hands + ([] if hit is None else [hit]), key=lambda hd: -hd.score)[:1]
-        best = _closest([ViewHand((hd.uv + 0.5) * s / size + np.array([x0, y0]) - 0.5, hd.handedness, hd.score)
-                         for hd in hands], gt)
-        found += best is not None
-        a, b = pck(None if best is None else best.uv, gt)
-        c2 += pck(None if best is None else best.uv, gt, 0.2)[0]
-        correct += a
-        total += b
-    return {"pck_0_1": correct / total if total else None, "pck_0_2": c2 / total if total else None,
-            "hands": len(items), "found": found, "keypoints": total, "crop_scale": scale,
-            "protocol": "top-down (label box given)" if top_down else "detect in the crop"}
+            cands = sorted(cands + ([] if hit is None else [hit]), key=lambda hd: -hd.score)[:1]
+            tallies["box"].add(_closest(back(cands), gt), gt)
+    found = tallies["detect"].report(len(items), scale, "detect in the crop")
+    if not top_down:
+        return found
+    rep = tallies["box"].report(len(items), scale, "top-down (label box given)")
+    rep["detect_in_crop"] = found
+    return rep
+
+
+@dataclass
+class _Tally:
+    """PCK counts of one protocol."""
+
+    correct: int = 0
+    correct_0_2: int = 0
+    total: int = 0
+    found: int = 0
+
+    def add(self, best: ViewHand | None, gt: Labelled) -> None:
+        uv = None if best is None else best.uv
+        self.found += best is not None
+        a, b = pck(uv, gt)
+        self.correct += a
+        self.total += b
+        self.correct_0_2 += pck(uv, gt, 0.2)[0]
+
+    def report(self, hands: int, scale: float, protocol: str) -> dict[str, Any]:
+        n = self.total
+        return {"pck_0_1": self.correct / n if n else None, "pck_0_2": self.correct_0_2 / n if n else None,
+                "hands": hands, "found": self.found, "keypoints": n, "crop_scale": scale, "protocol": protocol}
 
 
 def _centred_in(uv: Array, box: Array) -> bool:
@@ -186,9 +209,11 @@ def pck_report(items: list[Labelled], landmarker: Callable[[NDArray[np.uint8]], 
     """The field's protocol as the figures: the hand's box given in a 3× crop (top-down, where
     the landmarker takes a box); beside it the detector finding the hand in the 3× crop
     (``detect_in_crop``) and in the 2× crop (``crop_2x``)."""
-    found = crop_protocol(items, landmarker, CROP_SCALE)
-    rep = crop_protocol(items, landmarker, CROP_SCALE, top_down=True) if hasattr(landmarker, "in_box") else dict(found)
-    rep["detect_in_crop"] = found
+    if hasattr(landmarker, "in_box"):
+        rep = crop_protocol(items, landmarker, CROP_SCALE, top_down=True)
+    else:
+        rep = crop_protocol(items, landmarker, CROP_SCALE)
+        rep["detect_in_crop"] = dict(rep)
     rep["crop_2x"] = crop_protocol(items, landmarker, 2.0)
     return rep
 

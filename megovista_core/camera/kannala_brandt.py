@@ -70,6 +70,20 @@ def max_valid_angle(k: Array) -> float:
     return a
 
 
+def image_mask(uv: Array, width: int, height: int, margin: float = 0.0) -> NDArray[np.bool_]:
+    """Mask of pixels ``(..., 2)`` inside ``[margin, W - margin) × [margin, H - margin)`` of an
+    image whose pixel centres are at integers (it spans [-0.5, W - 0.5))."""
+    uv = np.asarray(uv, dtype=np.float64)
+    return ((uv[..., 0] >= -0.5 + margin) & (uv[..., 0] < width - 0.5 - margin)
+            & (uv[..., 1] >= -0.5 + margin) & (uv[..., 1] < height - 0.5 - margin))
+
+
+def pixel_grid(width: int, height: int) -> Array:
+    """(H, W, 2) every pixel centre ``(u, v)``."""
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    return np.stack([u, v], axis=-1)
+
+
 @dataclass(frozen=True)
 class KannalaBrandt:
     """One Kannala–Brandt camera.
@@ -261,9 +275,7 @@ class KannalaBrandt:
 
         Pixel centres are at integer coordinates; the image spans [-0.5, W - 0.5).
         """
-        uv = np.asarray(uv, dtype=np.float64)
-        return ((uv[..., 0] >= -0.5 + margin) & (uv[..., 0] < self.width - 0.5 - margin)
-                & (uv[..., 1] >= -0.5 + margin) & (uv[..., 1] < self.height - 0.5 - margin))
+        return image_mask(uv, self.width, self.height, margin)
 
     def pixel_grid_rays(self) -> tuple[Array, Array]:
         """Rays of every pixel centre.
@@ -271,9 +283,7 @@ class KannalaBrandt:
         Returns:
             (rays, valid): (H, W, 3) and (H, W).
         """
-        u, v = np.meshgrid(np.arange(self.width, dtype=np.float64),
-                           np.arange(self.height, dtype=np.float64))
-        return self.unproject(np.stack([u, v], axis=-1))
+        return self.unproject(pixel_grid(self.width, self.height))
 
     # ------------------------------------------------------------------ I/O
     def to_dict(self) -> dict[str, Any]:

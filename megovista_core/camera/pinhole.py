@@ -13,6 +13,7 @@ from typing import Any, Mapping
 import numpy as np
 from numpy.typing import NDArray
 
+from megovista_core.camera.kannala_brandt import image_mask, pixel_grid
 from megovista_core.errors import InputError
 
 Array = NDArray[np.float64]
@@ -52,11 +53,6 @@ class Pinhole:
         f = 0.5 * width / np.tan(np.radians(0.5 * fov_deg))
         return cls(width, height, f, f, 0.5 * (width - 1), 0.5 * (height - 1))
 
-    @property
-    def theta_max(self) -> float:
-        """Largest angle from the axis that still projects (just under 90°), radians."""
-        return 0.5 * np.pi - 1e-6
-
     def project(self, points: Array) -> tuple[Array, Array]:
         """(..., 3) camera-frame points -> ((..., 2) pixels, (...) mask of points in front)."""
         p = np.asarray(points, dtype=np.float64)
@@ -75,14 +71,11 @@ class Pinhole:
 
     def in_image(self, uv: Array, margin: float = 0.0) -> Array:
         """Mask of pixels inside ``[margin, W - margin) × [margin, H - margin)`` (image spans [-0.5, W - 0.5))."""
-        uv = np.asarray(uv, dtype=np.float64)
-        return ((uv[..., 0] >= -0.5 + margin) & (uv[..., 0] < self.width - 0.5 - margin)
-                & (uv[..., 1] >= -0.5 + margin) & (uv[..., 1] < self.height - 0.5 - margin))
+        return image_mask(uv, self.width, self.height, margin)
 
     def pixel_grid_rays(self) -> tuple[Array, Array]:
         """Rays of every pixel centre: (H, W, 3) and (H, W)."""
-        u, v = np.meshgrid(np.arange(self.width, dtype=np.float64), np.arange(self.height, dtype=np.float64))
-        return self.unproject(np.stack([u, v], axis=-1))
+        return self.unproject(pixel_grid(self.width, self.height))
 
     def to_dict(self) -> dict[str, Any]:
         return {"model": MODEL_NAME, "width": self.width, "height": self.height,
@@ -94,13 +87,4 @@ class Pinhole:
                        float(d["cx"]), float(d["cy"]))
 
 
-def camera_from_dict(d: Mapping[str, Any]) -> Any:
-    """A :class:`Pinhole` or a KB camera from its ``to_dict`` form (by its ``model`` name)."""
-    if d.get("model") == MODEL_NAME:
-        return Pinhole.from_dict(d)
-    from megovista_core.camera.kannala_brandt import KannalaBrandt
-
-    return KannalaBrandt.from_dict(d)
-
-
-__all__ = ["Pinhole", "camera_from_dict"]
+__all__ = ["Pinhole"]

@@ -139,8 +139,30 @@ def lower_field_views(layout: ViewLayout = ViewLayout()) -> list[PerspectiveView
             for y, p in layout.directions_deg]
 
 
+def frame_towards(z_dir: Array, up_hint: Array) -> Array:
+    """``fish_from_view`` (3, 3) of a view looking along ``z_dir`` whose image "up" (-y) is
+    ``up_hint`` as seen from there (its part across the view axis).
+
+    Args:
+        z_dir: (3,) the view's axis in the fisheye frame.
+        up_hint: (3,) the direction that should point up in the view.
+    """
+    z = np.asarray(z_dir, dtype=np.float64)
+    z = z / np.linalg.norm(z)
+    up_hint = np.asarray(up_hint, dtype=np.float64)
+    up = up_hint - (up_hint @ z) * z
+    n = np.linalg.norm(up)
+    if n < 1e-9:
+        up = np.array([0.0, -1.0, 0.0]) - z[1] * z
+        n = np.linalg.norm(up)
+    y = -up / n
+    x = np.cross(y, z)
+    return np.stack([x, y, z], 1)
+
+
 def view_towards(ray_fish: Array, fov_deg: float, size: int) -> PerspectiveView:
-    """A view centred on a fisheye-frame direction (for a crop around one hand).
+    """A view centred on a fisheye-frame direction (for a crop around one hand), the fisheye's
+    image "up" kept up (its x axis where the direction is nearly vertical).
 
     Args:
         ray_fish: (3,) direction in the fisheye frame.
@@ -149,11 +171,8 @@ def view_towards(ray_fish: Array, fov_deg: float, size: int) -> PerspectiveView:
     """
     z = np.asarray(ray_fish, dtype=np.float64)
     z = z / np.linalg.norm(z)
-    up = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    x = np.cross(up, z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    return PerspectiveView(np.stack([x, y, z], 1), size, fov_deg, "towards")
+    up = np.array([0.0, -1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([-1.0, 0.0, 0.0])
+    return PerspectiveView(frame_towards(z, up), size, fov_deg, "towards")
 
 
-__all__ = ["PerspectiveView", "ViewLayout", "lower_field_views", "view_rotation", "view_towards"]
+__all__ = ["PerspectiveView", "ViewLayout", "frame_towards", "lower_field_views", "view_rotation", "view_towards"]

@@ -44,7 +44,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from megovista_core.camera.views import PerspectiveView, ViewLayout, lower_field_views, view_towards
+from megovista_core.camera.views import PerspectiveView, ViewLayout, frame_towards, lower_field_views, view_towards
 from megovista_core.detect.detections import HandDetection
 from megovista_core.detect.hand_models import LANDMARK_SIZE, PALM_SIZE, HandLandmarkModel, Landmarks, Palm, PalmDetector
 from megovista_core.geometry.boxes import keypoint_box
@@ -147,19 +147,6 @@ def equalize(img: NDArray[np.uint8]) -> NDArray[np.uint8]:
     return cv2.cvtColor(lab, cv2.COLOR_LAB2BGR)
 
 
-def _frame(rays_z: Array, up_hint: Array) -> Array:
-    """(3, 3) camera_from_crop: columns x, y, z with z along ``rays_z`` and -y towards ``up_hint``."""
-    z = rays_z / np.linalg.norm(rays_z)
-    up = up_hint - (up_hint @ z) * z
-    n = np.linalg.norm(up)
-    if n < 1e-9:
-        up = np.array([0.0, -1.0, 0.0]) - z[1] * z
-        n = np.linalg.norm(up)
-    y = -up / n
-    x = np.cross(y, z)
-    return np.stack([x, y, z], 1)
-
-
 @dataclass
 class Crop:
     """An upright square patch around a hand: a pinhole view of the camera.
@@ -206,7 +193,7 @@ class Crop:
             start, end: (3,) rays setting the hand's direction (wrist, knuckles).
         """
         c = rays.mean(0)
-        R = _frame(c, end - start)
+        R = frame_towards(c, end - start)
         t = rays @ R
         p = t[:, :2] / t[:, 2:3]
         lo, hi = p.min(0), p.max(0)
@@ -215,7 +202,7 @@ class Crop:
         mid = mid + np.array([0.0, -shift_up * h])
         centre = R @ np.array([mid[0], mid[1], 1.0])
         up_cam = R @ np.array([0.0, -1.0, 0.0])
-        R2 = _frame(centre, up_cam)
+        R2 = frame_towards(centre, up_cam)
         return Crop(R2, max(0.5 * scale * max(w, h), 1e-3))
 
 
@@ -485,11 +472,11 @@ class MediaPipeDetector:
         if not (ok.all() and c_ok):
             return None
         best = None
-        base = _frame(c_ray, np.array([0.0, -1.0, 0.0]))
+        base = frame_towards(c_ray, np.array([0.0, -1.0, 0.0]))
         for k in range(4):
             a = 0.5 * np.pi * k
             up = base @ np.array([np.sin(a), -np.cos(a), 0.0])
-            R = _frame(c_ray, up)
+            R = frame_towards(c_ray, up)
             t = rays @ R
             half = float(np.abs(t[:, :2] / t[:, 2:3]).max())
             hit = self._confirm(img, Crop(R, max(half * 2.0, 1e-3)))
