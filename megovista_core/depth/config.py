@@ -16,7 +16,7 @@ from megovista_core.depth.matchers import OnnxParams, SgbmParams, StereoMatcher,
 from megovista_core.depth.point import PointParams
 from megovista_core.depth.rectify import RectifyParams, RigRectification, rig_rectification
 from megovista_core.errors import InputError
-from megovista_core.params import Params
+from megovista_core.params import Params, bad
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -35,6 +35,12 @@ class RoiParams(Params):
         min_common_frac: least share of the box inside a pair's common view for that pair.
         pairs: ``all`` (every pair that sees the box, fused) or ``best`` (one pair: the one
             that sees most of the box, nearest its view's centre; about half the time).
+        window: what is matched: ``point`` (a request with a point: a square around it, all
+            that the point's estimate reads plus the matcher's context; without a point, the
+            box) or ``box`` (the whole box, for maps of the whole hand).
+        point_context: the square's half side in radii of the point's disc
+            (:class:`~megovista_core.depth.point.PointParams`).
+        point_half_min_px: its smallest half side, MID pixels.
     """
 
     range_min_m: float = 0.15
@@ -45,6 +51,16 @@ class RoiParams(Params):
     max_window_px: int = 60000
     min_common_frac: float = 0.3
     pairs: str = "all"
+    window: str = "point"
+    point_context: float = 3.0
+    point_half_min_px: float = 24.0
+
+    def validate(self) -> None:
+        for name, allowed in (("pairs", ("all", "best")), ("window", ("point", "box"))):
+            if getattr(self, name) not in allowed:
+                raise bad(name, f"{getattr(self, name)!r} is not {' or '.join(allowed)}")
+        if self.point_context <= 0 or self.point_half_min_px <= 0:
+            raise bad("point_context", "the point window's size must be positive")
 
 
 @dataclass(frozen=True, kw_only=True)

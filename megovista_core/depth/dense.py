@@ -47,7 +47,7 @@ def dense_depth(images: Mapping[str, NDArray], rig: DepthRig) -> DenseDepth:
     """Dense fused depth of one rig frame.
 
     Args:
-        images: camera name -> (H, W, 3) uint8 BGR fisheye image (``mid`` and the sides).
+        images: camera name -> (H, W[, 3]) uint8 BGR or grey fisheye image (``mid`` and the sides).
         rig: the rig's depth state.
 
     Returns:

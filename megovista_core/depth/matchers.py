@@ -31,6 +31,8 @@ class StereoMatcher(abc.ABC):
     """A dense matcher on a rectified pair (see the module docstring)."""
 
     name: str = "matcher"
+    #: whether the matcher uses colour; one that does not is fed grey images (decoded so).
+    color: bool = True
 
     def margins(self, num_disparities: int) -> tuple[int, int]:
         """Columns ``(left, right)`` the matcher needs beyond a region for its results there.
@@ -107,6 +109,7 @@ class SgbmMatcher(StereoMatcher):
     def __init__(self, params: SgbmParams | None = None) -> None:
         self.params = params or SgbmParams()
         p = self.params
+        self.color = p.color
         if p.mode not in _MODES:
             raise InputError(f"unknown SGBM mode {p.mode!r}", field="sgbm.mode",
                              rule=f"one of {', '.join(_MODES)}")

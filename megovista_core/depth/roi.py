@@ -1,7 +1,10 @@
 """Region-of-interest depth: metric range on the MID fisheye pixels of given boxes (hands).
 
 Per box and per pair that sees it, only a window of the cached rectified planes is sampled:
-the rows and columns the box maps to, plus the disparity margin. The partner's window is
+the rows and columns the box maps to, plus the disparity margin. A request with a point (the
+wrist) matches by default only a square around it, what the point's estimate reads plus the
+matcher's context (``RoiParams.window``): on the benchmark's 800² hands half the time of the
+whole box, the wrist's median error a little lower and its 95th percentile a little higher. The partner's window is
 shifted by the smallest disparity of the range searched, so the matcher searches a narrow
 band (``[d_lo, d_lo + n)``) at the cost of ``n`` extra columns only. The disparities are read
 back on the box's MID pixels (:mod:`~megovista_core.depth.fusion`), the two pairs fused, and
@@ -194,12 +197,26 @@ def _pair_depth(rig: DepthRig, images: Mapping[str, NDArray], plan: _PairPlan
 def _one(images: Mapping[str, NDArray], req: RoiRequest, rig: DepthRig,
          band: tuple[float, float]) -> RoiDepth:
     mid = rig.calibration.mid.model
-    win = _mid_window(req.bbox, rig.params.roi.margin_px, mid.width, mid.height)
+    roi, pp = rig.params.roi, rig.params.point
+    point = None
+    if req.point is not None and all(math.isfinite(float(x)) for x in req.point):
+        point = (float(req.point[0]), float(req.point[1]))
+    radius = 0.0
+    if point is not None:
+        diag = math.hypot(req.bbox[2] - req.bbox[0], req.bbox[3] - req.bbox[1])
+        radius = min(max(pp.radius_frac * diag, pp.radius_min_px), pp.radius_max_px)
+    if point is not None and roi.window == "point":
+        # Only what the point's estimate reads, with context for the matcher.
+        half = max(roi.point_context * radius, roi.point_half_min_px)
+        win = _mid_window((point[0] - half, point[1] - half, point[0] + half, point[1] + half), 0,
+                          mid.width, mid.height)
+    else:
+        win = _mid_window(req.bbox, roi.margin_px, mid.width, mid.height)
     if win is None:
         return RoiDepth(req, OUTSIDE_IMAGE)
     u0, v0, u1, v1 = win
     plans = [pl for pl in (_plan(rig, s, win, band) for s in rig.partners) if pl is not None]
-    if rig.params.roi.pairs == "best" and len(plans) > 1:
+    if roi.pairs == "best" and len(plans) > 1:
         # The pair that sees most of the box, nearest its view's centre (least stretched).
         plans = [max(plans, key=lambda pl: float(pl.inside.mean() * pl.ray_z[pl.inside].mean()))]
     if not plans:
@@ -221,12 +238,7 @@ def _one(images: Mapping[str, NDArray], req: RoiRequest, rig: DepthRig,
         return RoiDepth(req, defects[0], (u0, v0))
     rng, conf = fuse_pairs(ranges, confs, rig.params.fusion, disps)
     valid = float(np.isfinite(rng).mean())
-    pt = NONE
-    if req.point is not None and all(math.isfinite(float(x)) for x in req.point):
-        pp = rig.params.point
-        diag = math.hypot(req.bbox[2] - req.bbox[0], req.bbox[3] - req.bbox[1])
-        radius = min(max(pp.radius_frac * diag, pp.radius_min_px), pp.radius_max_px)
-        pt = point_range(rng, conf, (u0, v0), (float(req.point[0]), float(req.point[1])), radius, pp)
+    pt = NONE if point is None else point_range(rng, conf, (u0, v0), point, radius, pp)
     status = OK if valid > 0 else NO_VALID_DEPTH
     return RoiDepth(req, status, (u0, v0), rng, conf, valid, pt, tuple(used))
 
@@ -235,7 +247,7 @@ def roi_depth(images: Mapping[str, NDArray], requests: Sequence[RoiRequest], rig
     """Metric depth around boxes in one rig frame.
 
     Args:
-        images: camera name -> (H, W, 3) uint8 BGR fisheye image of one rig frame (``mid``
+        images: camera name -> (H, W[, 3]) uint8 BGR or grey fisheye image of one rig frame (``mid``
             and the side cameras of ``rig``).
         requests: the boxes (MID fisheye pixels), each with an optional point.
         rig: the rig's depth state (rectifications, matcher, parameters).

@@ -134,8 +134,9 @@ def run(params: DepthParams, inputs: StageInputs, workdir: Path, progress: Progr
                 hands = tracks.get(ts, [])
                 seen.add(ts)
                 is_kf = frame.sequence in keyframes
-                # Decoded when read: a box seen by one side camera never decodes the other one.
-                images = frame.images(cams)
+                # Decoded when read (a box seen by one side camera never decodes the other one),
+                # to grey for a matcher that does not use colour.
+                images = frame.images(cams, grey=not rig.matcher.color)
                 if hands:
                     reqs = [RoiRequest(tuple(float(v) for v in h.bbox),  # type: ignore[arg-type]
                                        (float(h.wrist[0]), float(h.wrist[1])), h.track) for h in hands]

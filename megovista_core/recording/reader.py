@@ -122,7 +122,7 @@ class RigFrame:
         self.cameras = [n for n in S.CAMERA_TOPICS if n in encoded]
         self._encoded = encoded
         self._formats = formats
-        self._decoded: dict[str, np.ndarray] = {}
+        self._decoded: dict[tuple[str, bool], np.ndarray] = {}
 
     def __repr__(self) -> str:
         return (f"RigFrame(sequence={self.sequence}, timestamp_ns={self.timestamp_ns}, "
@@ -136,15 +136,17 @@ class RigFrame:
         """``jpeg`` or ``png``."""
         return self._formats[name]
 
-    def image(self, name: str) -> np.ndarray:
-        """The decoded image of camera ``name``: uint8 (H, W, 3) BGR or (H, W) gray.
+    def image(self, name: str, grey: bool = False) -> np.ndarray:
+        """The decoded image of camera ``name``: uint8 (H, W, 3) BGR or (H, W) gray; with
+        ``grey``, always (H, W) (decoded straight to grey, which skips a JPEG's chroma).
 
         Raises:
             InputError: the bytes do not decode.
         """
-        img = self._decoded.get(name)
+        key = (name, grey)
+        img = self._decoded.get(key)
         if img is None:
-            img = decode_image(self._encoded[name])
+            img = decode_image(self._encoded[name], cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_UNCHANGED)
             if img is None:
                 topic = S.CAMERA_TOPICS[name]
                 raise InputError(f"image {self.sequence} on {topic} does not decode",
@@ -152,12 +154,13 @@ class RigFrame:
                                  rule="image data must decode as its format")
             if img.ndim == 3 and img.shape[2] == 4:
                 img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
-            self._decoded[name] = img
+            self._decoded[key] = img
         return img
 
-    def images(self, cameras: Sequence[str] | None = None) -> FrameImages:
-        """``cameras`` (default all of this frame's) as a mapping that decodes on first read."""
-        return FrameImages(self, self.cameras if cameras is None else cameras)
+    def images(self, cameras: Sequence[str] | None = None, grey: bool = False) -> FrameImages:
+        """``cameras`` (default all of this frame's) as a mapping that decodes on first read
+        (``grey``: to (H, W) grey, see :meth:`image`)."""
+        return FrameImages(self, self.cameras if cameras is None else cameras, grey)
 
 
 class FrameImages(Mapping[str, np.ndarray]):
@@ -165,15 +168,15 @@ class FrameImages(Mapping[str, np.ndarray]):
     only when it is read (:meth:`RigFrame.image`): a consumer that needs some cameras of a frame
     decodes only those."""
 
-    __slots__ = ("_frame", "_cameras")
+    __slots__ = ("_frame", "_cameras", "_grey")
 
-    def __init__(self, frame: "RigFrame", cameras: Sequence[str]) -> None:
-        self._frame, self._cameras = frame, tuple(cameras)
+    def __init__(self, frame: "RigFrame", cameras: Sequence[str], grey: bool = False) -> None:
+        self._frame, self._cameras, self._grey = frame, tuple(cameras), grey
 
     def __getitem__(self, name: str) -> np.ndarray:
         if name not in self._cameras:
             raise KeyError(name)
-        return self._frame.image(name)
+        return self._frame.image(name, self._grey)
 
     def __iter__(self) -> Iterator[str]:
         return iter(self._cameras)

@@ -94,6 +94,32 @@ def test_best_pair_mode_uses_one_pair(rig256: RigCalibration, plane_scene) -> No
     assert o.status == "ok" and len(o.pairs) == 1
 
 
+def test_point_window_matches_only_around_the_point_and_agrees_with_the_box(rig256: RigCalibration,
+                                                                          plane_scene) -> None:
+    images, _, plane = plane_scene
+    m = rig256.mid.model
+    u, v = m.cx - 10, m.cy + 12
+    req = RoiRequest(_box(u, v, 40), (u + 25, v + 20))
+    box = roi_depth(images, [req], DepthRig(rig256, replace(DepthParams(), roi=RoiParams(window="box"))))[0]
+    point = roi_depth(images, [req], DepthRig(rig256))[0]
+    assert box.status == point.status == "ok"
+    # The point's square: 24 px each side (its disc is ~7 px here, 3 radii < 24), against
+    # the box's 80 px and margins.
+    assert all(abs(n - 49) <= 1 for n in point.range.shape)
+    assert all(n >= 88 for n in box.range.shape)
+    pu, pv = point.origin
+    assert abs(pu - (req.point[0] - 24)) <= 1 and abs(pv - (req.point[1] - 24)) <= 1
+    ray, _ = m.unproject(np.array(req.point))
+    exact = plane.dist / float(ray @ plane.normal)
+    assert point.point.range_m == pytest.approx(exact, rel=0.01)
+    assert point.point.range_m == pytest.approx(box.point.range_m, rel=0.005)
+    # Without a point the box is matched whatever the window setting.
+    nopoint = roi_depth(images, [RoiRequest(req.bbox)], DepthRig(rig256))[0]
+    assert nopoint.range.shape == box.range.shape
+    with pytest.raises(InputError, match="window"):
+        RoiParams(window="hand")
+
+
 # ------------------------------------------------------------ rendered hands (simulator)
 @pytest.fixture(scope="module")
 def rendered_frames() -> tuple[Episode, list[tuple[int, dict, dict]]]:

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
+import numpy as np
+
 from megovista_core.recording.reader import DECODES, Recording
 from megovista_core.recording.validate import validate_recording
 
@@ -21,6 +24,13 @@ def test_every_decode_is_counted_once_and_frame_images_decode_only_what_is_read(
         n1, t1 = DECODES.snapshot()
         assert n1 == n0 + 1 and t1 >= t0
         assert "right" not in images
+        # Grey on request: straight from the bytes to (H, W), counted, cached apart.
+        grey = frame.images(["mid"], grey=True)["mid"]
+        assert grey.ndim == 2 and grey.shape == mid.shape[:2]
+        assert np.array_equal(grey, cv2.imdecode(np.frombuffer(frame.encoded("mid"), np.uint8),
+                                                 cv2.IMREAD_GRAYSCALE))
+        assert frame.images(["mid"], grey=True)["mid"] is grey and images["mid"] is mid
+        assert DECODES.snapshot()[0] == n1 + 1
 
 
 def test_validation_decodes_every_image_and_counts_them(tiny_episode: Path) -> None:
