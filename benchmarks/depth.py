@@ -85,9 +85,11 @@ def default_cases(quick: bool = False) -> list[BenchCase]:
 
 
 def default_variants() -> dict[str, DepthParams]:
-    """The settings compared: the default (both pairs fused) and the one-pair ROI mode."""
+    """The settings compared: the default (both pairs fused, a square around the wrist), the
+    whole box (maps of the whole hand) and the one-pair mode on the whole box."""
     base = DepthParams()
-    return {"sgbm": base, "sgbm-best-pair": replace(base, roi=RoiParams(pairs="best"))}
+    return {"sgbm": base, "sgbm-box": replace(base, roi=RoiParams(window="box")),
+            "sgbm-best-pair": replace(base, roi=RoiParams(window="box", pairs="best"))}
 
 
 def truth_requests(ep: Episode, index: int, states: dict, min_joints: int = 10) -> list[RoiRequest]:
@@ -123,16 +125,20 @@ def _score_frame(acc: _Acc, results, mid_range: NDArray, mid_ids: NDArray) -> No
         hand[int(math.ceil(b[1])):int(b[3]) + 1, int(math.ceil(b[0])):int(b[2]) + 1] = True
         hand &= mid_ids == gid
         acc.hands += 1
-        acc.hand_px += int(hand.sum())
         if res.range.size:
             u0, v0 = res.origin
             h, w = res.range.shape
+            # The hand's pixels the map covers: all of them for a box window, those in the
+            # wrist's square for a point window.
             sub = hand[v0:v0 + h, u0:u0 + w]
+            acc.hand_px += int(sub.sum())
             est = res.range[sub]
             tru = mid_range[v0:v0 + h, u0:u0 + w][sub]
             ok = np.isfinite(est)
             acc.valid_px += int(ok.sum())
             acc.err.append(np.abs(est[ok] - tru[ok]) / tru[ok])
+        else:
+            acc.hand_px += int(hand.sum())  # nothing measured
         iu, iv = (int(round(c)) for c in res.request.point)
         if 0 <= iv < mid_ids.shape[0] and 0 <= iu < mid_ids.shape[1] and mid_ids[iv, iu] == gid:
             acc.ranges.append(float(mid_range[iv, iu]))
