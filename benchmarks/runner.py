@@ -89,6 +89,7 @@ def run_bench(out: Path, quick: bool = False, with_baseline: bool = True, with_d
                "stage_wall_s": {n: m["wall_time_s"] for n, m in manifests.items()},
                "stage_peak_rss_gib": {n: m["peak_rss_bytes"] / 2**30 for n, m in manifests.items()},
                "head_timings_s": manifests["head"]["summary"].get("timings_s"),
+               "mano_timings_s": manifests.get("mano", {}).get("summary", {}).get("timings_s"),
                "profile": profile_rows(manifests, wall, decode_floor(folder / "recording.mcap")),
                "reused_stages": reused}
         if "mano" in folders:
@@ -126,7 +127,8 @@ def run_bench(out: Path, quick: bool = False, with_baseline: bool = True, with_d
     text.append("hand-eye per day: " + json.dumps(handeye))
     for r in results:
         text.append(f"{r['name']}: stage wall s {r['stage_wall_s']}, peak GiB "
-                    f"{ {k: round(v, 2) for k, v in r['stage_peak_rss_gib'].items()} }, head steps s {r['head_timings_s']}")
+                    f"{ {k: round(v, 2) for k, v in r['stage_peak_rss_gib'].items()} }, head steps s {r['head_timings_s']}, "
+                    f"mano steps s {r['mano_timings_s']}")
     text.append(f"bench wall time {time.perf_counter() - t_start:.0f} s ({'quick' if quick else 'full'})")
     report = "\n".join(text)
     (out / "bench.md").write_text("```\n" + report + "\n```\n")

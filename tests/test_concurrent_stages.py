@@ -80,6 +80,11 @@ def test_head_runs_beside_detect_and_depth_and_the_labels_are_those_of_a_sequent
         assert m["cpu_time_s"] >= 0 and m["peak_rss_bytes"] > 0 and m["decode"]["images"] >= 0, name
     assert side["ingest"].manifest["decode"]["images"] == 3 * seq["depth"].manifest["summary"]["frames"]
     assert side["head"].manifest["decode"]["images"] > 0 and side["head"].manifest["decode"]["cpu_s"] > 0
+    steps = side["mano"].manifest["summary"]["timings_s"]  # the mano stage's steps
+    assert set(steps) == {"init", "shape_pass", "chunks", "resolves", "other", "optimise"}
+    assert steps["init"] > 0 and steps["chunks"] > 0
+    assert steps["shape_pass"] + steps["chunks"] + steps["resolves"] + steps["other"] == \
+        pytest.approx(steps["optimise"], abs=0.05)
 
 
 # --- the scheduler on a graph of sleeping stages ------------------------------------------------

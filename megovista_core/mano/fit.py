@@ -78,6 +78,8 @@ class FitParams(Params):
         min_conf: keypoints below this confidence are ignored.
         fit_betas: fit the proportions (``betas[1:]``) always and the size (``betas[0]``)
             where a wrist range is known.
+        settled_step: a hand whose step changes no parameter by more than this (radians,
+            metres, shape units) stops iterating (0: every hand takes every iteration).
     """
 
     iterations: int = 20
@@ -89,6 +91,7 @@ class FitParams(Params):
     w_betas: float = 0.05
     min_conf: float = 0.05
     fit_betas: bool = True
+    settled_step: float = 1e-6
 
 
 @dataclass
@@ -314,16 +317,28 @@ def fit_hands(layer: HandLayer, model: KannalaBrandt, keypoints: Array, R_init: 
     frozen = np.zeros((B, NP), bool)
     frozen[:, S_BETAS:] = ~free_b
     lam = np.full(B, 1e-2)
-    args = (uv, conf, scale, known, r_t, sig, params, lim, relaxed)
+    rows = (uv, conf, scale, known, r_t, sig)
+    fixed = (params, lim, relaxed)
+    # Hands whose fit has settled (a step that changes no parameter by more than
+    # ``settled_step``, or damping at its bound) leave the batch: the rest iterate alone.
+    active = np.arange(B)
     for _ in range(params.iterations):
-        obj, _, H, g = _normal_equations(sk, model, p, *args, with_jacobian=True)
+        if not len(active):
+            break
+        args = tuple(a[active] for a in rows) + fixed
+        pa = p[active]
+        obj, _, H, g = _normal_equations(sk, model, pa, *args, with_jacobian=True)
         assert H is not None and g is not None
-        step = _lm_step(H, g, lam, frozen)
-        p_new = p + step
+        step = _lm_step(H, g, lam[active], frozen[active])
+        p_new = pa + step
         obj_new, _, _, _ = _normal_equations(sk, model, p_new, *args, with_jacobian=False)
         better = np.isfinite(obj_new) & (obj_new < obj)
-        p[better] = p_new[better]
-        lam = np.where(better, np.maximum(lam / 3.0, 1e-7), np.minimum(lam * 4.0, 1e7))
+        p[active[better]] = p_new[better]
+        la = np.where(better, np.maximum(lam[active] / 3.0, 1e-7), np.minimum(lam[active] * 4.0, 1e7))
+        lam[active] = la
+        settled = (np.abs(step).max(1) < params.settled_step) | (la >= 1e7)
+        active = active[~settled]
+    args = rows + fixed
     obj, rms, _, _ = _normal_equations(sk, model, p, *args, with_jacobian=False)
     tot = np.where(np.isfinite(obj), obj, np.inf).reshape(N, K)
     best = np.argmin(tot, axis=1)

@@ -10,6 +10,7 @@ benchmark's "without sequence optimisation" row), and per-frame residuals for QC
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -127,7 +128,9 @@ def run(params: ManoParams, inputs: StageInputs, workdir: Path, progress: Progre
     mano_dir = inputs.user.get("mano_dir")
     layers = {side: hand_layer(side, mano_dir) for side in SIDES}
     progress(0.02, "per-frame initialisation")
+    t0 = time.perf_counter()
     init = init_frames(tracks, ranges, calib, layers, params.init)
+    init_s = time.perf_counter() - t0
     mid0, world0 = init_tables(init, traj)
     write_hands_csv(workdir / INIT_MID_FILE, mid0)
     write_hands_csv(workdir / INIT_WORLD_FILE, world0)
@@ -150,6 +153,8 @@ def run(params: ManoParams, inputs: StageInputs, workdir: Path, progress: Progre
     brief = {k: v for k, v in summary.items() if k != "convergence"}
     brief["converged"] = result.convergence.converged
     brief["iterations"] = result.convergence.iterations
+    brief["timings_s"] = {"init": round(init_s, 2), **result.convergence.timings_s(),
+                          "optimise": round(result.convergence.wall_s, 2)}
     return StageResult(list(OUTPUTS), brief)
 
 

@@ -110,6 +110,25 @@ def test_lifting_and_fit_recover_articulation(mid_camera: KannalaBrandt) -> None
     assert procrustes_errors(plain.joints, J).mean() * 1e3 > lifted[0].mean() + 1.0
 
 
+def test_settled_hands_leave_the_batch_without_changing_the_fit(mid_camera: KannalaBrandt) -> None:
+    side = "right"
+    layer = builtin_hand_layer(side)
+    _, _, J = _hands(side, 24, 7)
+    uv, _ = mid_camera.project(J)
+    kp = _noisy(mid_camera, uv, side, 3)
+    rest = rest_hand(side)
+    pp = palm_poses(mid_camera, kp, rest[PALM_JOINTS] - rest[0])
+    pose0, _ = lift_hand_pose(mid_camera, kp, pp.R, pp.wrist, rest, side, np.radians(RELAXED_DEG))
+    every = fit_hands(layer, mid_camera, kp, pp.R, pp.wrist, params=FitParams(settled_step=0.0), pose_init=pose0)
+    settled = fit_hands(layer, mid_camera, kp, pp.R, pp.wrist, params=FitParams(), pose_init=pose0)
+    # Each hand keeps its own rows through the shrinking batch: the same fit to a micrometre.
+    assert np.abs(settled.joints - every.joints).max() < 1e-6
+    assert np.allclose(settled.objective, every.objective, rtol=1e-6)
+    # A coarse threshold stops early and visibly changes fits: the setting is used.
+    coarse = fit_hands(layer, mid_camera, kp, pp.R, pp.wrist, params=FitParams(settled_step=0.05), pose_init=pose0)
+    assert np.abs(coarse.joints - every.joints).max() > 1e-4
+
+
 def test_wrist_range_fixes_depth_and_size(mid_camera: KannalaBrandt) -> None:
     side = "left"
     layer = builtin_hand_layer(side)

@@ -102,6 +102,15 @@ class ConvergenceRecord:
     def iterations(self) -> int:
         return sum(c.solve.iterations for c in self.chunks)
 
+    def timings_s(self) -> dict[str, float]:
+        """Seconds of wall time per step: the shape pass, the chunks, the IRLS re-solves, and
+        the rest of the call (selection, warm starts, assembling)."""
+        shape = self.shape_pass.wall_s if self.shape_pass is not None else 0.0
+        chunks = sum(c.solve.wall_s for c in self.chunks)
+        resolves = sum(r.wall_s for r in self.resolves)
+        return {"shape_pass": round(shape, 2), "chunks": round(chunks, 2), "resolves": round(resolves, 2),
+                "other": round(max(self.wall_s - shape - chunks - resolves, 0.0), 2)}
+
     def to_dict(self) -> dict:
         """JSON-ready summary (for the stage's summary / manifest)."""
         return {"method": self.method, "converged": self.converged, "iterations": self.iterations,
