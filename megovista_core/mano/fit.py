@@ -38,7 +38,7 @@ from megovista_core.geometry.so3 import hat, so3_exp, so3_log
 from megovista_core.mano.anatomy import joint_axes, rom_limits_rad
 from megovista_core.mano.layer import NUM_BETAS, PARENTS21, HandLayer
 from megovista_core.mano.skeleton import OPENPOSE_FROM_MANO21
-from megovista_core.params import Params
+from megovista_core.params import Params, bad
 
 Array = NDArray[np.float64]
 
@@ -92,6 +92,12 @@ class FitParams(Params):
     min_conf: float = 0.05
     fit_betas: bool = True
     settled_step: float = 1e-6
+
+    def validate(self) -> None:
+        if self.iterations < 0:
+            raise bad("iterations", "must be >= 0")
+        if self.settled_step < 0:
+            raise bad("settled_step", "must be >= 0 (0: every hand takes every iteration)")
 
 
 @dataclass
