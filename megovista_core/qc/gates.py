@@ -381,7 +381,8 @@ def fitted_scale_gate(imu: ScaleEstimate | None, seed_scale: float | None,
 
 
 def coverage_gates(timestamps_ns: NDArray[np.int64], has_head_pose: BoolArray,
-                   observed: dict[str, BoolArray], params: QcParams = QcParams()) -> list[GateResult]:
+                   observed: dict[str, BoolArray], params: QcParams = QcParams(),
+                   held_back: list[dict] | None = None) -> list[GateResult]:
     """Head-pose coverage and, per hand, the coverage of confident observations.
 
     Args:
@@ -390,6 +391,9 @@ def coverage_gates(timestamps_ns: NDArray[np.int64], has_head_pose: BoolArray,
         observed: side -> (T,) frames with a confident observation of that hand
             (:attr:`megovista_core.mano.optimise.result.HandSequence.observed`).
         params: thresholds.
+        held_back: the observations the mano stage refused (its ``convergence.segments``:
+            ``side``, inclusive ``frames``, ``reason``); each hand's gate lists its own under
+            ``held_back`` with their timestamps, so the missing frames say why they are missing.
 
     Returns:
         ``coverage_head`` and ``coverage_{side}`` for each side given.
@@ -411,6 +415,15 @@ def coverage_gates(timestamps_ns: NDArray[np.int64], has_head_pose: BoolArray,
     out.append(gate("coverage_head", has_head_pose, params.min_head_coverage,
                     "frames with a head pose"))
     for side in sorted(observed):
-        out.append(gate(f"coverage_{side}", observed[side], params.min_hand_coverage,
-                        f"frames with a confident observation of the {side} hand"))
+        g = gate(f"coverage_{side}", observed[side], params.min_hand_coverage,
+                 f"frames with a confident observation of the {side} hand")
+        held = []
+        for seg in held_back or []:
+            a, b = (int(f) for f in seg["frames"])
+            if seg.get("side") == side and 0 <= a <= b < T:
+                held.append({"frames": [a, b], "timestamps_ns": [int(timestamps_ns[a]), int(timestamps_ns[b])],
+                             "reason": str(seg.get("reason", ""))})
+        g.detail["held_back_frames"] = sum(h["frames"][1] - h["frames"][0] + 1 for h in held)
+        g.detail["held_back"] = held[:params.max_listed_ranges]
+        out.append(g)
     return out

@@ -12,10 +12,10 @@ episode when too much of a hand is masked.
 
 from __future__ import annotations
 
+import json
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import shutil
 
 import numpy as np
 
@@ -23,6 +23,7 @@ from megovista_core.head.stage import SUMMARY_FILE as HEAD_SUMMARY_FILE, TRAJECT
 from megovista_core.labels.hands_table import read_hands_csv, write_hands_csv
 from megovista_core.labels.npz import save_npz
 from megovista_core.mano.stage import HANDS_MID_FILE, HANDS_WORLD_FILE, MANO_FILE, QC_INPUTS_FILE
+from megovista_core.mano.stage import SUMMARY_FILE as MANO_SUMMARY_FILE
 from megovista_core.params import Params
 from megovista_core.plan import QC_FILE
 from megovista_core.progress import Progress
@@ -63,7 +64,9 @@ def run(params: QcStageParams, inputs: StageInputs, workdir: Path, progress: Pro
     gates.append(track_jumps_gate(hands, keypoints, params.gates))
     interpolated = np.zeros(len(ts), bool)
     interpolated[np.asarray(head.get("interpolated_frames", []), dtype=np.int64)] = True
-    gates.extend(coverage_gates(ts, ~interpolated, {s: q[f"{s}_observed"] for s in hands}, params.gates))
+    held_back = json.loads((mano_dir / MANO_SUMMARY_FILE).read_text()).get("convergence", {}).get("segments", [])
+    gates.extend(coverage_gates(ts, ~interpolated, {s: q[f"{s}_observed"] for s in hands}, params.gates,
+                                held_back))
     masks: dict[str, np.ndarray] = {}
     segments: list[MaskedSegment] = []
     if params.gates.mask_hand_gates:
@@ -98,5 +101,5 @@ OUTPUTS = (QC_FILE, *HAND_LABEL_FILES)
 SPEC = register(StageSpec(
     name="qc", deps=("ingest", "head", "mano"), run=run, params_type=QcStageParams, writes=OUTPUTS,
     reads=(("head", TRAJECTORY_FILE), ("head", HEAD_SUMMARY_FILE), ("mano", HANDS_WORLD_FILE),
-           ("mano", HANDS_MID_FILE), ("mano", MANO_FILE), ("mano", QC_INPUTS_FILE)),
+           ("mano", HANDS_MID_FILE), ("mano", MANO_FILE), ("mano", QC_INPUTS_FILE), ("mano", MANO_SUMMARY_FILE)),
     publishes=((QC_FILE, QC_FILE), *((f, f) for f in HAND_LABEL_FILES))))

@@ -146,6 +146,16 @@ def test_coverage_gates() -> None:
     assert gates["coverage_head"].detail["missing"][0]["frames"] == [50, 69]
     assert gates["coverage_left"].passed
     assert not gates["coverage_right"].passed and np.isclose(gates["coverage_right"].value, 0.3)
+    assert gates["coverage_right"].detail["held_back"] == [] and gates["coverage_right"].detail["held_back_frames"] == 0
+    # The observations the mano stage refused are listed with the hand they belong to, and why.
+    held = [{"side": "right", "frames": [60, 89], "reason": "track_jump"},
+            {"side": "left", "frames": [5, 5], "reason": "range_jump"}]
+    gates = {g.name: g for g in coverage_gates(ts, head, obs, QcParams(), held)}
+    assert gates["coverage_right"].detail["held_back"] == [
+        {"frames": [60, 89], "timestamps_ns": [int(ts[60]), int(ts[89])], "reason": "track_jump"}]
+    assert gates["coverage_right"].detail["held_back_frames"] == 30
+    assert gates["coverage_left"].detail["held_back_frames"] == 1 and gates["coverage_left"].passed
+    assert "held_back" not in gates["coverage_head"].detail
 
 
 # ---------------------------------------------------------------- qc.json
