@@ -7,7 +7,6 @@ named, the stage beside it is stopped, and the budget caps how many run at once.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from datetime import datetime
