@@ -4,9 +4,9 @@ Per box and per pair that sees it, only a window of the cached rectified planes 
 the rows and columns the box maps to, plus the disparity margin. A request with a point (the
 wrist) matches by default only a square around it, what the point's estimate reads plus the
 matcher's context (``RoiParams.window``): on the benchmark's 800² hands half the time of the
-whole box, the wrist's median error a little lower and its 95th percentile a little higher. The partner's window is
-shifted by the smallest disparity of the range searched, so the matcher searches a narrow
-band (``[d_lo, d_lo + n)``) at the cost of ``n`` extra columns only. The disparities are read
+whole box, the wrist's median error a little lower and its 95th percentile a little higher.
+The partner's window is shifted by the smallest disparity of the range searched, so the
+matcher searches a narrow band (``[d_lo, d_lo + n)``) at the cost of ``n`` extra columns only. The disparities are read
 back on the box's MID pixels (:mod:`~megovista_core.depth.fusion`), the two pairs fused, and
 a robust range taken at the box's point (the wrist; :mod:`~megovista_core.depth.point`).
 
@@ -247,8 +247,8 @@ def roi_depth(images: Mapping[str, NDArray], requests: Sequence[RoiRequest], rig
     """Metric depth around boxes in one rig frame.
 
     Args:
-        images: camera name -> (H, W[, 3]) uint8 BGR or grey fisheye image of one rig frame (``mid``
-            and the side cameras of ``rig``).
+        images: camera name -> (H, W[, 3]) uint8 BGR or grey fisheye image of one rig frame
+            (``mid`` and the side cameras of ``rig``).
         requests: the boxes (MID fisheye pixels), each with an optional point.
         rig: the rig's depth state (rectifications, matcher, parameters).
 

@@ -342,8 +342,8 @@ def fit_hands(layer: HandLayer, model: KannalaBrandt, keypoints: Array, R_init: 
         p[active[better]] = p_new[better]
         la = np.where(better, np.maximum(lam[active] / 3.0, 1e-7), np.minimum(lam[active] * 4.0, 1e7))
         lam[active] = la
-        settled = (np.abs(step).max(1) < params.settled_step) | (la >= 1e7)
-        active = active[~settled]
+        if params.settled_step > 0:
+            active = active[(np.abs(step).max(1) >= params.settled_step) & (la < 1e7)]
     args = rows + fixed
     obj, rms, _, _ = _normal_equations(sk, model, p, *args, with_jacobian=False)
     tot = np.where(np.isfinite(obj), obj, np.inf).reshape(N, K)
