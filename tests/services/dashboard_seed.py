@@ -76,6 +76,8 @@ def build_artifacts(sim_dir: Path, out: Path) -> dict[str, Path]:
         kp = np.where((observed & ok.all(axis=1))[:, None, None], uv, np.nan).astype(np.float32)
         arrays.update({f"{side}_observed": observed, f"{side}_residual": residual, f"{side}_keypoints": kp})
     np.savez(mano / "qc_inputs.npz", **arrays)
+    # The stage's summary: QC lists what its segment step held back (nothing here).
+    (mano / "mano.json").write_text(json.dumps({"convergence": {"segments": []}}) + "\n")
     shutil.copyfile(Path(sim_dir) / "truth" / "hands_mano.npz", mano / "hands_mano.npz")  # the label format
     # the gates fail rather than mask here: the review pages show failing gates (masked
     # segments are seeded separately, see seed_episode)
