@@ -103,6 +103,12 @@ def _observed_keypoints(h: HandObservations) -> np.ndarray:
     return np.where(h.present[:, None, None], h.keypoints, np.nan).astype(np.float32)
 
 
+def held_back_segments(folder: Path) -> list[dict]:
+    """The observations the sequence optimiser's segment step held back, from the stage's
+    ``mano.json`` (``side``, inclusive ``frames``, ``reason``)."""
+    return json.loads((folder / SUMMARY_FILE).read_text())["convergence"]["segments"]
+
+
 def init_tables(init: dict, traj: PoseTrajectory) -> tuple[dict, dict]:
     """The per-frame initialisation as label tables (MID frame, and world via the head)."""
     mid, world = {}, {}

@@ -12,7 +12,6 @@ episode when too much of a hand is masked.
 
 from __future__ import annotations
 
-import json
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,8 +21,8 @@ import numpy as np
 from megovista_core.head.stage import SUMMARY_FILE as HEAD_SUMMARY_FILE, TRAJECTORY_FILE, read_summary, read_trajectory
 from megovista_core.labels.hands_table import read_hands_csv, write_hands_csv
 from megovista_core.labels.npz import save_npz
-from megovista_core.mano.stage import HANDS_MID_FILE, HANDS_WORLD_FILE, MANO_FILE, QC_INPUTS_FILE
-from megovista_core.mano.stage import SUMMARY_FILE as MANO_SUMMARY_FILE
+from megovista_core.mano.stage import (HANDS_MID_FILE, HANDS_WORLD_FILE, MANO_FILE, QC_INPUTS_FILE,
+                                       SUMMARY_FILE as MANO_SUMMARY_FILE, held_back_segments)
 from megovista_core.params import Params
 from megovista_core.plan import QC_FILE
 from megovista_core.progress import Progress
@@ -64,9 +63,8 @@ def run(params: QcStageParams, inputs: StageInputs, workdir: Path, progress: Pro
     gates.append(track_jumps_gate(hands, keypoints, params.gates))
     interpolated = np.zeros(len(ts), bool)
     interpolated[np.asarray(head.get("interpolated_frames", []), dtype=np.int64)] = True
-    held_back = json.loads((mano_dir / MANO_SUMMARY_FILE).read_text()).get("convergence", {}).get("segments", [])
     gates.extend(coverage_gates(ts, ~interpolated, {s: q[f"{s}_observed"] for s in hands}, params.gates,
-                                held_back))
+                                held_back_segments(mano_dir)))
     masks: dict[str, np.ndarray] = {}
     segments: list[MaskedSegment] = []
     if params.gates.mask_hand_gates:
