@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from megovista_core.geometry.so3 import so3_exp
-from megovista_core.params import Params
+from megovista_core.params import Params, bad
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -30,7 +30,9 @@ class LocalizeParams(Params):
         huber_px: Huber scale, in pixels (converted with each observation's pixel angle).
         inlier_px: residual bound for inliers after refinement, pixels.
         min_inliers: fewer inliers and the frame is not localised (it is interpolated).
-        iterations: Gauss–Newton iterations.
+        iterations: Gauss–Newton iterations at most. step_tol: they stop once a step moves
+            the pose by less than this (radians and metres together; 1e-7 is a tenth of a
+            micrometre, after three or four iterations from the interpolated pose).
     """
 
     window: int = 21
@@ -40,6 +42,13 @@ class LocalizeParams(Params):
     inlier_px: float = 3.0
     min_inliers: int = 12
     iterations: int = 8
+    step_tol: float = 1e-7
+
+    def validate(self) -> None:
+        if self.iterations < 1:
+            raise bad("iterations", f"must be >= 1, got {self.iterations}")
+        if self.step_tol < 0:
+            raise bad("step_tol", f"must be >= 0, got {self.step_tol}")
 
 
 def tangent_basis(rays: NDArray) -> NDArray:
@@ -108,7 +117,7 @@ def refine_rig_pose(R: NDArray, t: NDArray, X: NDArray, rays: NDArray, cam_idx: 
         dR = so3_exp(delta[:3])
         R = dR @ R
         t = dR @ t + delta[3:]
-        if np.linalg.norm(delta) < 1e-10:
+        if np.linalg.norm(delta) < params.step_tol:
             break
     p_cam = np.einsum("nij,nj->ni", Rcs[cam_idx], X @ R.T + t) + tc
     u = p_cam / np.linalg.norm(p_cam, axis=1, keepdims=True)

@@ -21,7 +21,7 @@ import pycolmap
 from numpy.typing import NDArray
 
 from megovista_core.errors import QualityError
-from megovista_core.params import Params
+from megovista_core.params import Params, bad
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -31,6 +31,8 @@ class MappingParams(Params):
         ba_global_max_refinements, ba_global_max_num_iterations: global BA rationing.
         ba_local_num_images: local BA window. threads: worker threads (-1: all cores).
         max_runtime_s: abort budget (0: none).
+        ba_function_tolerance: the local and global adjustments stop once an iteration lowers
+            the cost by less than this fraction (COLMAP's 0 runs every iteration).
     """
 
     init_min_tri_angle: float = 1.5
@@ -43,6 +45,11 @@ class MappingParams(Params):
     filter_max_reproj_error: float = 3.0
     threads: int = -1
     max_runtime_s: int = 0
+    ba_function_tolerance: float = 1e-6
+
+    def validate(self) -> None:
+        if not 0 <= self.ba_function_tolerance < 1:
+            raise bad("ba_function_tolerance", f"must lie in [0, 1), got {self.ba_function_tolerance}")
 
 
 def pipeline_options(params: MappingParams) -> pycolmap.IncrementalPipelineOptions:
@@ -59,6 +66,8 @@ def pipeline_options(params: MappingParams) -> pycolmap.IncrementalPipelineOptio
     o.ba_global_points_ratio = params.ba_global_points_ratio
     o.ba_global_max_refinements = params.ba_global_max_refinements
     o.ba_global_max_num_iterations = params.ba_global_max_num_iterations
+    o.ba_local_function_tolerance = params.ba_function_tolerance
+    o.ba_global_function_tolerance = params.ba_function_tolerance
     o.random_seed = 0
     if params.max_runtime_s:
         o.max_runtime_seconds = int(params.max_runtime_s)

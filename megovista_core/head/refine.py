@@ -17,7 +17,7 @@ import numpy as np
 import pycolmap
 
 from megovista_core.head.mapping import native_log
-from megovista_core.params import Params
+from megovista_core.params import Params, bad
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -28,6 +28,10 @@ class RefineParams(Params):
         max_error_px: observations above this after a round are dropped.
         rounds: filter-and-adjust rounds. max_iterations: of the first adjustment;
         later ones start near the optimum and get ``later_iterations``.
+        function_tolerance: Ceres stops an adjustment once an iteration lowers the cost by
+            less than this fraction (COLMAP's 0 always runs every iteration; 1e-6, Ceres'
+            own default, stopped a 12 s episode's refinement after a quarter of the CPU time at
+            the same reprojection error).
     """
 
     near_m: float = 0.8
@@ -36,10 +40,16 @@ class RefineParams(Params):
     rounds: int = 3
     max_iterations: int = 40
     later_iterations: int = 15
+    function_tolerance: float = 1e-6
+
+    def validate(self) -> None:
+        if not 0 <= self.function_tolerance < 1:
+            raise bad("function_tolerance", f"must lie in [0, 1), got {self.function_tolerance}")
 
 
-def bundle_adjust(rec: pycolmap.Reconstruction, max_iterations: int) -> None:
-    """Robust (soft-L1) global BA of poses and points, calibration and rig frozen."""
+def bundle_adjust(rec: pycolmap.Reconstruction, max_iterations: int, function_tolerance: float = 0.0) -> None:
+    """Robust (soft-L1) global BA of poses and points, calibration and rig frozen, for at most
+    ``max_iterations`` or until the relative cost decrease falls below ``function_tolerance``."""
     bo = pycolmap.BundleAdjustmentOptions()
     bo.refine_focal_length = False
     bo.refine_principal_point = False
@@ -51,6 +61,7 @@ def bundle_adjust(rec: pycolmap.Reconstruction, max_iterations: int) -> None:
     c.loss_function_scale = 1.0
     s = c.solver_options
     s.max_num_iterations = max_iterations
+    s.function_tolerance = function_tolerance
     c.solver_options = s
     bo.ceres = c
     pycolmap.bundle_adjustment(rec, bo)
@@ -96,12 +107,12 @@ def refine_map(rec: pycolmap.Reconstruction, params: RefineParams, log: Path | N
                 removed += 1
     filtered = 0
     for r in range(params.rounds):
-        bundle_adjust(rec, params.max_iterations if r == 0 else params.later_iterations)
+        bundle_adjust(rec, params.max_iterations if r == 0 else params.later_iterations, params.function_tolerance)
         obs = pycolmap.ObservationManager(rec)
         n = obs.filter_points3D_with_large_reprojection_error(params.max_error_px, set(rec.point3D_ids()))
         filtered += int(n)
         if n == 0:
             break
     else:
-        bundle_adjust(rec, params.later_iterations)
+        bundle_adjust(rec, params.later_iterations, params.function_tolerance)
     return RefineReport(removed, filtered, float(rec.compute_mean_reprojection_error()), rec.num_points3D())

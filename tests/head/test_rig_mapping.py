@@ -87,3 +87,36 @@ def test_noisy_correspondences(tmp_path) -> None:
     rec, m, seed, ids = _map(seq, tmp_path)
     ate, rot, scale = _errors(seq, m)
     assert ate < 2.0 and rot < 0.1 and abs(scale - 1) < 0.01
+
+
+def test_refinement_stops_once_converged_at_the_same_map(tmp_path) -> None:
+    """Ceres' relative-decrease stop (``function_tolerance``) ends the adjustments early and
+    leaves the map where running every iteration would (COLMAP's 0)."""
+    import pycolmap
+
+    seq = make_sequence(noise_px=0.5, seed=3)
+    db = tmp_path / "db.db"
+    ids = write_database(db, seq.calib, seq.cameras, seq.features, seq.matches, len(seq.R_wr))
+    mapped = run_mapping(db, tmp_path, MappingParams(), None)
+    (tmp_path / "mapped").mkdir()
+    mapped.write(str(tmp_path / "mapped"))
+    keys = {v: k for k, v in ids.image_ids.items()}
+    out = {}
+    for tol in (0.0, 1e-6):
+        rec = pycolmap.Reconstruction(str(tmp_path / "mapped"))
+        report = refine_map(rec, RefineParams(near_m=0.0, function_tolerance=tol))
+        out[tol] = (report, _errors(seq, extract_map(rec, keys)))
+    (r_all, e_all), (r_tol, e_tol) = out[0.0], out[1e-6]
+    assert r_tol.mean_reprojection_px == pytest.approx(r_all.mean_reprojection_px, rel=1e-3)
+    assert abs(e_tol[0] - e_all[0]) < 0.02 * e_all[0] + 1e-3      # ATE within 2 %
+    assert e_tol[0] < 2.0
+
+
+def test_tolerances_are_checked() -> None:
+    from megovista_core.errors import InputError
+    from megovista_core.head.localize import LocalizeParams
+
+    for build in (lambda: RefineParams(function_tolerance=1.5), lambda: MappingParams(ba_function_tolerance=-1.0),
+                  lambda: LocalizeParams(step_tol=-1.0), lambda: LocalizeParams(iterations=0)):
+        with pytest.raises(InputError):
+            build()
