@@ -100,7 +100,8 @@ def _empty(side: str, ts: NDArray[np.int64], source: str) -> HandInit:
     return HandInit(np.zeros((T, 3)), np.zeros((T, 45)), np.zeros((T, NUM_BETAS)), np.zeros((T, 3)),
                     np.zeros(T, bool), side=side, timestamps_ns=ts, joints=np.full((T, 21, 3), np.nan),
                     residual_px=np.full(T, np.nan), track=np.full(T, -1, np.int64),
-                    range_source=np.zeros(T, np.int8), filled=np.zeros(T, bool), source=source)
+                    range_source=np.zeros(T, np.int8), filled=np.zeros(T, bool), source=source,
+                    palm_range_m=np.full(T, np.nan))
 
 
 def init_frames(tracks: Sequence[FrameDetections], wrist_ranges: WristRanges | Mapping | None,
@@ -160,6 +161,7 @@ def _init_frames(tracks: Sequence[FrameDetections], wrist_ranges: WristRanges | 
         rest_op = layer.rest_joints()[0].detach().cpu().numpy().astype(np.float64)[OPENPOSE_FROM_MANO21]
         pp = palm_poses(model, kp, rest_op[PALM_JOINTS] - rest_op[0], min_conf=params.keypoint_conf)
         use = enough & pp.ok
+        res.palm_range_m[fidx[use]] = np.linalg.norm(pp.wrist[use, 0], axis=1)
         r = np.full(len(pick), np.nan)
         c = np.ones(len(pick))
         for i, (f, h) in enumerate(pick):

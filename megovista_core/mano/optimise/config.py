@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 from megovista_core.mano.optimise.consistency import ConsistencyConfig
 from megovista_core.mano.optimise.robust import RobustConfig
-from megovista_core.params import Params
+from megovista_core.params import Params, bad
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -134,6 +134,15 @@ class SelectionConfig(Params):
         depth_init_tolerance: largest relative disagreement between the measured range and
             the initialisation's (a per-frame regressor's depth is off by centimetres, not by
             tens of per cent).
+        depth_size_tolerance: largest disagreement (|log|) between a measured range and the
+            one the palm keypoints imply at the hand's size, as a running median over
+            ``depth_size_window`` measured frames on each side (the hand's size is the median
+            ratio over the track). A range measured on another surface — the other hand in
+            front of the wrist in a side camera, say — can be confident and steady, so the
+            other depth tests pass it; against the hand's image size it is tens of per cent
+            off, while the palm's own noise (≈ 4 % a frame) averages out in the window.
+        depth_size_window: see ``depth_size_tolerance`` (0: no size test).
+        depth_size_min_frames: the size test needs this many frames with both ranges.
         spread_range: (min, max) RMS distance of the keypoints from their centroid over the
             box diagonal.
         bone_ratio_log_tol: largest median |log| of the ratio between 2D bone lengths and the
@@ -160,6 +169,9 @@ class SelectionConfig(Params):
     depth_max_dev_m: float = 0.02
     depth_mad_factor: float = 4.0
     depth_init_tolerance: float = 0.35
+    depth_size_tolerance: float = 0.18
+    depth_size_window: int = 5
+    depth_size_min_frames: int = 15
     spread_range: tuple[float, float] = (0.08, 0.6)
     bone_ratio_log_tol: float = 0.35
     lr_min_wrist_box_fraction: float = 0.2
@@ -167,6 +179,12 @@ class SelectionConfig(Params):
     lr_min_wrist_3d_m: float = 0.03
     max_gap_frames: int = 8
     min_track_frames: int = 3
+
+    def validate(self) -> None:
+        if not self.depth_size_tolerance > 0:
+            raise bad("depth_size_tolerance", "must be > 0")
+        if self.depth_size_window < 0 or self.depth_size_min_frames < 1:
+            raise bad("depth_size_window", "must be >= 0 (0: no size test), with depth_size_min_frames >= 1")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -113,6 +113,8 @@ class HandInit:
         range_source: (T,) 0 none, 1 hand size, 2 depth stage, or None.
         filled: (T,) the hand was interpolated by the tracker, or None.
         source: the hand model used (built-in skeleton or official MANO).
+        palm_range_m: (T,) the wrist's range implied by the palm keypoints alone (PnP of the
+            mean hand's palm, so it scales with the hand's size; NaN where none), or None.
     """
 
     global_orient: Array
@@ -128,6 +130,7 @@ class HandInit:
     range_source: NDArray[np.int8] | None = None
     filled: BoolArray | None = None
     source: str = ""
+    palm_range_m: Array | None = None
 
     def __post_init__(self) -> None:
         self.valid = np.asarray(self.valid, dtype=bool).reshape(-1)
@@ -139,6 +142,7 @@ class HandInit:
             betas = np.tile(betas, (T, 1))
         self.betas = _f64(betas, (T, NUM_BETAS), "betas")
         self.transl = _f64(self.transl, (T, 3), "transl")
+        self.palm_range_m = _f64(self.palm_range_m, (T,), "palm_range_m", fill=np.nan)
         finite = (np.isfinite(self.global_orient).all(1) & np.isfinite(self.hand_pose).all(1)
                   & np.isfinite(self.transl).all(1))
         self.valid = self.valid & finite

@@ -257,6 +257,9 @@ def select_hand(obs: HandObservations, init: HandInit, camera: KannalaBrandt, la
     agree = ~init.valid | (np.abs(r - r_init) <= cfg.depth_init_tolerance * np.maximum(r_init, 1e-6))
     failed["depth_init"] = depth_valid & consistent & ~agree
     depth_ok = depth_valid & consistent & agree
+    size_ok = _range_fits_size(r, init.palm_range_m, depth_ok, cfg)
+    failed["depth_size"] = depth_ok & ~size_ok
+    depth_ok &= size_ok
 
     reproj_ok = detection & spread_ok & bone_ok
     kp_weight = np.where(reproj_ok[:, None] & usable, np.clip(obs.keypoint_conf, 0, 1), 0.0)
@@ -269,6 +272,29 @@ def select_hand(obs: HandObservations, init: HandInit, camera: KannalaBrandt, la
     sel.failed["left_right"] = np.zeros(T, bool)
     _update_observed(sel, cfg)
     return sel
+
+
+def _range_fits_size(r: Array, palm_r: Array, measured: BoolArray, cfg: SelectionConfig) -> BoolArray:
+    """(T,) whether each measured range agrees with the hand's image size.
+
+    ``log(r / palm_r)`` is the hand's size over the mean hand's at every measured frame; its
+    median over the track is the hand's own. The running median of the deviation from it over
+    ``depth_size_window`` measured frames on each side must stay within
+    ``depth_size_tolerance`` (see :class:`SelectionConfig`). True everywhere when the test is
+    off or has fewer than ``depth_size_min_frames`` frames to go on.
+    """
+    ok = np.ones(len(r), bool)
+    both = measured & np.isfinite(palm_r) & (palm_r > 0)
+    idx = np.flatnonzero(both)
+    if cfg.depth_size_window == 0 or len(idx) < cfg.depth_size_min_frames:
+        return ok
+    dev = np.log(r[idx] / palm_r[idx])
+    dev -= np.median(dev)
+    k = cfg.depth_size_window
+    padded = np.pad(dev, k, mode="edge")
+    run = np.median(np.lib.stride_tricks.sliding_window_view(padded, 2 * k + 1), axis=1)
+    ok[idx] = np.abs(run) <= cfg.depth_size_tolerance
+    return ok
 
 
 def _update_observed(sel: HandSelection, cfg: SelectionConfig) -> None:

@@ -142,3 +142,29 @@ def test_left_right_disagreement_drops_the_weaker_hand(case) -> None:
     s = select()
     assert s["left"].failed["left_right"][f] and not s["left"].observed[f]
     assert not s["right"].failed["left_right"][f] and s["right"].observed[f]
+
+
+def test_a_steady_range_on_another_surface_fails_the_size_test(small_problem, layers, rng) -> None:
+    """A confident, smooth range 28 % short for a third of a second (another hand in front of
+    the wrist in a side camera): only the hand's image size gives it away."""
+    obs = copy.deepcopy(small_problem.observations)
+    init = {s: copy.deepcopy(i) for s, i in small_problem.init.items()}
+    cam = small_problem.calibration.mid.model
+    h = obs.hands["right"]
+    true_r = np.linalg.norm(small_problem.truth["right"].joints_mid[:, 0], axis=1)
+    # What the palm keypoints imply at the mean hand's size: this hand is 6 % larger, ±4 % a frame.
+    init["right"].palm_range_m = true_r / 1.06 * np.exp(rng.normal(0, 0.04, len(true_r)))
+    measured = h.present & np.isfinite(h.wrist_range_m)
+    clean = select_observations(obs, init, cam, layers, CFG)["right"]
+    assert not clean.failed["depth_size"].any()
+    frames = np.flatnonzero(measured)
+    planted = frames[len(frames) // 2 - 5: len(frames) // 2 + 5]
+    h.wrist_range_m[planted] *= 0.72
+    s = select_observations(obs, init, cam, layers, CFG)["right"]
+    assert (s.depth_weight[planted] == 0).all()
+    assert s.failed["depth_size"][planted[2:-2]].all()
+    assert not s.failed["depth_size"][~np.isin(np.arange(len(h.present)), planted)].any()
+    assert s.kp_weight[planted].sum() > 0          # only the range goes
+    # Without a palm range (no test possible) nothing is flagged by it.
+    init["right"].palm_range_m = np.full(len(true_r), np.nan)
+    assert not select_observations(obs, init, cam, layers, CFG)["right"].failed["depth_size"].any()
