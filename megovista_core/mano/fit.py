@@ -259,12 +259,16 @@ def _lm_step(H: Array, g: Array, lam: Array, frozen: NDArray[np.bool_]) -> Array
     """Batched damped Gauss–Newton step ``−(H + λ diag H)⁻¹ g`` with frozen parameters (torch
     batched linear algebra: far faster than looping LAPACK over small systems)."""
     keep = torch.from_numpy(~frozen).to(torch.float64)                            # (B, P)
-    Ht = torch.from_numpy(H) * keep[:, :, None] * keep[:, None, :]
+    A = torch.from_numpy(H) * keep[:, :, None] * keep[:, None, :]
     gt = torch.from_numpy(g) * keep
-    diag = torch.diagonal(Ht, dim1=1, dim2=2)
-    damp = torch.from_numpy(lam)[:, None] * (diag + 1e-6) + (1.0 - keep)
-    A = Ht + torch.diag_embed(damp)
-    step = -torch.linalg.solve(A, gt[..., None])[..., 0]
+    diag = A.diagonal(dim1=1, dim2=2)
+    diag.add_(torch.from_numpy(lam)[:, None] * (diag + 1e-6) + (1.0 - keep))
+    # Damped Gauss–Newton matrices are positive definite: Cholesky, with LU where one is not.
+    L, info = torch.linalg.cholesky_ex(A)
+    step = -torch.cholesky_solve(gt[..., None], L)[..., 0]
+    bad = info != 0
+    if bool(bad.any()):
+        step[bad] = -torch.linalg.solve(A[bad], gt[bad][..., None])[..., 0]
     return (step * keep).numpy()
 
 
