@@ -39,7 +39,7 @@ from megovista_core.mano.skeleton import OPENPOSE_PARENTS
 Array = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 CHECKS = ("detection", "spread", "bone_ratio", "depth_validity", "depth_dispersion",
-          "depth_init", "left_right")
+          "depth_init", "depth_size", "left_right")
 BONES = np.array([(int(OPENPOSE_PARENTS[j]), j) for j in range(1, 21)])
 BONE_OF = {j: j - 1 for j in range(1, 21)}  # the bone ending at joint j (rows of BONES)
 FINGERS = [[1, 2, 3, 4], [5, 6, 7, 8], [9, 10, 11, 12], [13, 14, 15, 16], [17, 18, 19, 20]]
@@ -52,6 +52,10 @@ class HandSelection:
     Attributes:
         kp_weight: (T, 21) weight of each keypoint in L_reproj (0: unused).
         depth_weight: (T,) weight of the wrist range in L_sdepth (0: unused).
+        range_m: (T,) the range L_sdepth compares the wrist with: the measured one, or where
+            none was accepted, the one the hand's image size implies (NaN: none).
+        size_range: (T,) ``range_m`` is the size-implied one (weight
+            ``SelectionConfig.size_range_weight``).
         pose_weight: (T,) weight of the initialisation in L_pose (0: unused).
         observed: (T,) a confident observation: usable keypoints, or a usable range and
             initialisation.
@@ -71,12 +75,15 @@ class HandSelection:
     outliers: BoolArray | None = None
     init_mid_joints: Array | None = None
     box_scale: Array | None = None
+    range_m: Array | None = None
+    size_range: BoolArray | None = None
 
     def counts(self) -> dict[str, int]:
         """Frames failing each check, keypoint outliers and observed frames."""
         out = {k: int(v.sum()) for k, v in self.failed.items()}
         out["keypoint_outliers"] = int(self.outliers.sum()) if self.outliers is not None else 0
         out["observed"] = int(self.observed.sum())
+        out["size_ranges"] = int(self.size_range.sum()) if self.size_range is not None else 0
         return out
 
 
@@ -257,44 +264,58 @@ def select_hand(obs: HandObservations, init: HandInit, camera: KannalaBrandt, la
     agree = ~init.valid | (np.abs(r - r_init) <= cfg.depth_init_tolerance * np.maximum(r_init, 1e-6))
     failed["depth_init"] = depth_valid & consistent & ~agree
     depth_ok = depth_valid & consistent & agree
-    size_ok = _range_fits_size(r, init.palm_range_m, depth_ok, cfg)
+    size_ok, size_r = _range_fits_size(r, init.palm_range_m, depth_ok, cfg)
     failed["depth_size"] = depth_ok & ~size_ok
     depth_ok &= size_ok
 
     reproj_ok = detection & spread_ok & bone_ok
     kp_weight = np.where(reproj_ok[:, None] & usable, np.clip(obs.keypoint_conf, 0, 1), 0.0)
     pose_ok = detection & bone_ok & init.valid
-    sel = HandSelection(kp_weight=kp_weight,
-                        depth_weight=np.where(depth_ok, np.clip(obs.wrist_range_conf, 0, 1), 0.0),
+    # Where no range is accepted, the hand's image size stands in for one, weakly: without it
+    # the depth along the ray is held only by how the fingers happen to fit.
+    size_range = reproj_ok & ~depth_ok & np.isfinite(size_r) & (cfg.size_range_weight > 0)
+    depth_weight = np.where(depth_ok, np.clip(obs.wrist_range_conf, 0, 1),
+                            np.where(size_range, cfg.size_range_weight, 0.0))
+    sel = HandSelection(kp_weight=kp_weight, depth_weight=depth_weight,
                         pose_weight=pose_ok.astype(np.float64),
                         observed=np.zeros(T, bool), failed=failed, outliers=outliers,
-                        init_mid_joints=J_init, box_scale=box_scale)
+                        init_mid_joints=J_init, box_scale=box_scale,
+                        range_m=np.where(depth_ok, r, np.where(size_range, size_r, np.nan)),
+                        size_range=size_range)
     sel.failed["left_right"] = np.zeros(T, bool)
     _update_observed(sel, cfg)
     return sel
 
 
-def _range_fits_size(r: Array, palm_r: Array, measured: BoolArray, cfg: SelectionConfig) -> BoolArray:
-    """(T,) whether each measured range agrees with the hand's image size.
+def _range_fits_size(r: Array, palm_r: Array, measured: BoolArray, cfg: SelectionConfig
+                     ) -> tuple[BoolArray, Array]:
+    """Whether each measured range agrees with the hand's image size, and the range that size
+    implies at every frame.
 
     ``log(r / palm_r)`` is the hand's size over the mean hand's at every measured frame; its
     median over the track is the hand's own. The running median of the deviation from it over
     ``depth_size_window`` measured frames on each side must stay within
-    ``depth_size_tolerance`` (see :class:`SelectionConfig`). True everywhere when the test is
-    off or has fewer than ``depth_size_min_frames`` frames to go on.
+    ``depth_size_tolerance`` (see :class:`SelectionConfig`).
+
+    Returns:
+        (T,) agreement (True everywhere when the test is off or has fewer than
+        ``depth_size_min_frames`` frames to go on), and (T,) ``palm_r`` at the hand's size
+        (NaN where there is no palm range or no size).
     """
     ok = np.ones(len(r), bool)
+    none = np.full(len(r), np.nan)
     both = measured & np.isfinite(palm_r) & (palm_r > 0)
     idx = np.flatnonzero(both)
     if cfg.depth_size_window == 0 or len(idx) < cfg.depth_size_min_frames:
-        return ok
+        return ok, none
     dev = np.log(r[idx] / palm_r[idx])
-    dev -= np.median(dev)
+    size = np.median(dev)
+    dev -= size
     k = cfg.depth_size_window
     padded = np.pad(dev, k, mode="edge")
     run = np.median(np.lib.stride_tricks.sliding_window_view(padded, 2 * k + 1), axis=1)
     ok[idx] = np.abs(run) <= cfg.depth_size_tolerance
-    return ok
+    return ok, np.where(palm_r > 0, palm_r * np.exp(size), np.nan)
 
 
 def _update_observed(sel: HandSelection, cfg: SelectionConfig) -> None:

@@ -248,7 +248,7 @@ def _problem(hands: list[_Hand], frames_by_side: list[np.ndarray], x0: list[np.n
         cols["kp"].append(np.nan_to_num(o.keypoints[fr]))
         cols["kpw"].append(h.sel.kp_weight[fr])
         cols["box"].append(np.maximum(h.sel.box_scale[fr], 1.0))
-        cols["rng"].append(np.nan_to_num(o.wrist_range_m[fr]))
+        cols["rng"].append(np.nan_to_num(h.sel.range_m[fr]))
         cols["rngw"].append(h.sel.depth_weight[fr])
         cols["pose"].append(np.where(init[side].valid[fr, None], init[side].hand_pose[fr], 0.0))
         cols["posew"].append(h.sel.pose_weight[fr])
@@ -473,7 +473,8 @@ def _drop_inconsistent(obs: SequenceObservations, sel: dict[str, HandSelection],
     for side in SIDES:
         o = obs.hands[side]
         # only the ranges the selection accepts: low-confidence ranges jump by themselves
-        rng = np.where(o.present & (sel[side].depth_weight > 0), o.wrist_range_m, np.nan)
+        rng = np.where(o.present & (sel[side].depth_weight > 0) & ~sel[side].size_range,
+                       o.wrist_range_m, np.nan)
         flags = inconsistent_frames(o.keypoints, o.present, rng, obs.timestamps_ns, config.consistency)
         drop = np.zeros(len(o), bool)
         for reason, f in flags.items():

@@ -161,10 +161,36 @@ def test_a_steady_range_on_another_surface_fails_the_size_test(small_problem, la
     planted = frames[len(frames) // 2 - 5: len(frames) // 2 + 5]
     h.wrist_range_m[planted] *= 0.72
     s = select_observations(obs, init, cam, layers, CFG)["right"]
-    assert (s.depth_weight[planted] == 0).all()
+    # The planted range is used nowhere: the frames fall back to what the hand's size implies.
+    assert ((s.depth_weight[planted] == 0) | s.size_range[planted]).all()
+    assert not np.isclose(s.range_m[planted], h.wrist_range_m[planted]).any()
     assert s.failed["depth_size"][planted[2:-2]].all()
     assert not s.failed["depth_size"][~np.isin(np.arange(len(h.present)), planted)].any()
     assert s.kp_weight[planted].sum() > 0          # only the range goes
     # Without a palm range (no test possible) nothing is flagged by it.
     init["right"].palm_range_m = np.full(len(true_r), np.nan)
     assert not select_observations(obs, init, cam, layers, CFG)["right"].failed["depth_size"].any()
+
+
+def test_frames_without_a_range_get_the_one_the_hand_size_implies(small_problem, layers, rng) -> None:
+    obs = copy.deepcopy(small_problem.observations)
+    init = {s: copy.deepcopy(i) for s, i in small_problem.init.items()}
+    cam = small_problem.calibration.mid.model
+    h = obs.hands["left"]
+    true_r = np.linalg.norm(small_problem.truth["left"].joints_mid[:, 0], axis=1)
+    init["left"].palm_range_m = true_r / 0.95 * np.exp(rng.normal(0, 0.03, len(true_r)))
+    frames = np.flatnonzero(h.present & np.isfinite(h.wrist_range_m))
+    gap = frames[len(frames) // 2 - 4: len(frames) // 2 + 4]
+    h.wrist_range_m[gap] = np.nan                      # the side cameras lose the wrist
+    s = select_observations(obs, init, cam, layers, CFG)["left"]
+    filled = gap[s.kp_weight[gap].sum(1) > 0]
+    assert len(filled) >= 6
+    assert s.size_range[filled].all() and (s.depth_weight[filled] == CFG.size_range_weight).all()
+    # At the hand's own size (learnt from the measured frames), within the palm's noise.
+    assert np.abs(np.log(s.range_m[filled] / true_r[filled])).max() < 0.12
+    measured = np.setdiff1d(frames, gap)
+    keep = s.depth_weight[measured] > 0
+    assert np.array_equal(s.range_m[measured][keep], h.wrist_range_m[measured][keep])
+    assert not s.size_range[measured].any()
+    off = select_observations(obs, init, cam, layers, SelectionConfig(size_range_weight=0.0))["left"]
+    assert not off.size_range.any() and (off.depth_weight[gap] == 0).all()
