@@ -144,13 +144,13 @@ class SelectionConfig(Params):
         depth_size_window: see ``depth_size_tolerance`` (0: no size test).
         depth_size_min_frames: the size test needs this many frames with both ranges.
         size_range_weight: where no range is accepted, the range the hand's image size implies
-            enters L_sdepth with this weight (a measured range weighs its confidence, 0.3–1);
-            0: none. Its ≈ 4 % noise a frame is several σ of the depth term, but it is
-            unbiased, while the articulated fit alone settles centimetres short or long (the
-            fingers trade against depth) and the term's Huber caps each frame's pull. Measured
-            on two 800² episodes (12 s and 40 s, seed 102): 0.06 → 0.25 → 0.5 took the worst
-            wrist without a range from 51 to 35 to 28 mm (40 s) and from 18 to 16 mm (12 s),
-            PA-MPJPE-p within 0.2 %.
+            (the palm's PnP range at the hand's size, smoothed like the size test) enters
+            L_sdepth with this weight (a measured range weighs its confidence, 0.3–1); 0: none,
+            the default. Measured: on 800² episodes (seed 102, 12 s and 40 s) 0.5 took the worst
+            wrist without a range from 23 to 16 mm and from 58 to 28 mm (PA-MPJPE-p within
+            0.2 %), but on the 4 s 256² episode of the masking test it moved the left wrist's
+            median error from 7.5 to 16 mm and its worst from 20 to 41 mm: the size learnt from
+            few measured frames of a small hand is a few per cent off, and the term follows it.
         spread_range: (min, max) RMS distance of the keypoints from their centroid over the
             box diagonal.
         bone_ratio_log_tol: largest median |log| of the ratio between 2D bone lengths and the
@@ -180,7 +180,7 @@ class SelectionConfig(Params):
     depth_size_tolerance: float = 0.18
     depth_size_window: int = 5
     depth_size_min_frames: int = 15
-    size_range_weight: float = 0.5
+    size_range_weight: float = 0.0
     spread_range: tuple[float, float] = (0.08, 0.6)
     bone_ratio_log_tol: float = 0.35
     lr_min_wrist_box_fraction: float = 0.2

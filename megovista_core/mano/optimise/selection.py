@@ -310,12 +310,19 @@ def _range_fits_size(r: Array, palm_r: Array, measured: BoolArray, cfg: Selectio
         return ok, none
     dev = np.log(r[idx] / palm_r[idx])
     size = np.median(dev)
-    dev -= size
-    k = cfg.depth_size_window
-    padded = np.pad(dev, k, mode="edge")
-    run = np.median(np.lib.stride_tricks.sliding_window_view(padded, 2 * k + 1), axis=1)
-    ok[idx] = np.abs(run) <= cfg.depth_size_tolerance
-    return ok, np.where(palm_r > 0, palm_r * np.exp(size), np.nan)
+    ok[idx] = np.abs(_running_median(dev - size, cfg.depth_size_window)) <= cfg.depth_size_tolerance
+    # The palm's range is noisy frame to frame (a few per cent at 800², ten at 256²): smoothed
+    # the same way before it stands in for a measurement.
+    have = np.flatnonzero(np.isfinite(palm_r) & (palm_r > 0))
+    implied = none.copy()
+    implied[have] = np.exp(_running_median(np.log(palm_r[have]), cfg.depth_size_window) + size)
+    return ok, implied
+
+
+def _running_median(x: Array, k: int) -> Array:
+    """The median of each value and its ``k`` neighbours on either side (ends held)."""
+    padded = np.pad(x, k, mode="edge")
+    return np.median(np.lib.stride_tricks.sliding_window_view(padded, 2 * k + 1), axis=1)
 
 
 def _update_observed(sel: HandSelection, cfg: SelectionConfig) -> None:

@@ -161,9 +161,8 @@ def test_a_steady_range_on_another_surface_fails_the_size_test(small_problem, la
     planted = frames[len(frames) // 2 - 5: len(frames) // 2 + 5]
     h.wrist_range_m[planted] *= 0.72
     s = select_observations(obs, init, cam, layers, CFG)["right"]
-    # The planted range is used nowhere: the frames fall back to what the hand's size implies.
-    assert ((s.depth_weight[planted] == 0) | s.size_range[planted]).all()
-    assert not np.isclose(s.range_m[planted], h.wrist_range_m[planted]).any()
+    # The planted range is used nowhere.
+    assert (s.depth_weight[planted] == 0).all()
     assert s.failed["depth_size"][planted[2:-2]].all()
     assert not s.failed["depth_size"][~np.isin(np.arange(len(h.present)), planted)].any()
     assert s.kp_weight[planted].sum() > 0          # only the range goes
@@ -182,10 +181,11 @@ def test_frames_without_a_range_get_the_one_the_hand_size_implies(small_problem,
     frames = np.flatnonzero(h.present & np.isfinite(h.wrist_range_m))
     gap = frames[len(frames) // 2 - 4: len(frames) // 2 + 4]
     h.wrist_range_m[gap] = np.nan                      # the side cameras lose the wrist
-    s = select_observations(obs, init, cam, layers, CFG)["left"]
+    on = SelectionConfig(size_range_weight=0.5)
+    s = select_observations(obs, init, cam, layers, on)["left"]
     filled = gap[s.kp_weight[gap].sum(1) > 0]
     assert len(filled) >= 6
-    assert s.size_range[filled].all() and (s.depth_weight[filled] == CFG.size_range_weight).all()
+    assert s.size_range[filled].all() and (s.depth_weight[filled] == 0.5).all()
     # At the hand's own size (learnt from the measured frames), within the palm's noise.
     assert np.abs(np.log(s.range_m[filled] / true_r[filled])).max() < 0.12
     measured = np.setdiff1d(frames, gap)
