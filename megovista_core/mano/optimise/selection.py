@@ -271,8 +271,9 @@ def select_hand(obs: HandObservations, init: HandInit, camera: KannalaBrandt, la
     reproj_ok = detection & spread_ok & bone_ok
     kp_weight = np.where(reproj_ok[:, None] & usable, np.clip(obs.keypoint_conf, 0, 1), 0.0)
     pose_ok = detection & bone_ok & init.valid
-    # Where no range is accepted, the hand's image size stands in for one, weakly: without it
-    # the depth along the ray is held only by how the fingers happen to fit.
+    # Where no range is accepted, the hand's image size may stand in for one (off by default,
+    # see SelectionConfig.size_range_weight): otherwise the depth along the ray is held only by
+    # how the fingers happen to fit.
     size_range = reproj_ok & ~depth_ok & np.isfinite(size_r) & (cfg.size_range_weight > 0)
     depth_weight = np.where(depth_ok, np.clip(obs.wrist_range_conf, 0, 1),
                             np.where(size_range, cfg.size_range_weight, 0.0))
