@@ -144,16 +144,23 @@ def test_left_right_disagreement_drops_the_weaker_hand(case) -> None:
     assert not s["right"].failed["left_right"][f] and s["right"].observed[f]
 
 
+def _with_palm_ranges(problem, side: str, size: float, noise: float, rng):
+    """Copies of the problem's observations and inits, ``side``'s init holding the palm range
+    a hand ``size`` times the mean one would give (log-normal noise ``noise`` a frame)."""
+    obs = copy.deepcopy(problem.observations)
+    init = {s: copy.deepcopy(i) for s, i in problem.init.items()}
+    true_r = np.linalg.norm(problem.truth[side].joints_mid[:, 0], axis=1)
+    init[side].palm_range_m = true_r / size * np.exp(rng.normal(0, noise, len(true_r)))
+    return obs, init, true_r
+
+
 def test_a_steady_range_on_another_surface_fails_the_size_test(small_problem, layers, rng) -> None:
     """A confident, smooth range 28 % short for a third of a second (another hand in front of
     the wrist in a side camera): only the hand's image size gives it away."""
-    obs = copy.deepcopy(small_problem.observations)
-    init = {s: copy.deepcopy(i) for s, i in small_problem.init.items()}
+    # What the palm keypoints imply at the mean hand's size: this hand is 6 % larger, ±4 % a frame.
+    obs, init, true_r = _with_palm_ranges(small_problem, "right", 1.06, 0.04, rng)
     cam = small_problem.calibration.mid.model
     h = obs.hands["right"]
-    true_r = np.linalg.norm(small_problem.truth["right"].joints_mid[:, 0], axis=1)
-    # What the palm keypoints imply at the mean hand's size: this hand is 6 % larger, ±4 % a frame.
-    init["right"].palm_range_m = true_r / 1.06 * np.exp(rng.normal(0, 0.04, len(true_r)))
     measured = h.present & np.isfinite(h.wrist_range_m)
     clean = select_observations(obs, init, cam, layers, CFG)["right"]
     assert not clean.failed["depth_size"].any()
@@ -172,12 +179,9 @@ def test_a_steady_range_on_another_surface_fails_the_size_test(small_problem, la
 
 
 def test_frames_without_a_range_get_the_one_the_hand_size_implies(small_problem, layers, rng) -> None:
-    obs = copy.deepcopy(small_problem.observations)
-    init = {s: copy.deepcopy(i) for s, i in small_problem.init.items()}
+    obs, init, true_r = _with_palm_ranges(small_problem, "left", 0.95, 0.03, rng)
     cam = small_problem.calibration.mid.model
     h = obs.hands["left"]
-    true_r = np.linalg.norm(small_problem.truth["left"].joints_mid[:, 0], axis=1)
-    init["left"].palm_range_m = true_r / 0.95 * np.exp(rng.normal(0, 0.03, len(true_r)))
     frames = np.flatnonzero(h.present & np.isfinite(h.wrist_range_m))
     gap = frames[len(frames) // 2 - 4: len(frames) // 2 + 4]
     h.wrist_range_m[gap] = np.nan                      # the side cameras lose the wrist
