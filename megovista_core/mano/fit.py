@@ -266,9 +266,9 @@ def _lm_step(H: Array, g: Array, lam: Array, frozen: NDArray[np.bool_]) -> Array
     # Damped Gauss–Newton matrices are positive definite: Cholesky, with LU where one is not.
     L, info = torch.linalg.cholesky_ex(A)
     step = -torch.cholesky_solve(gt[..., None], L)[..., 0]
-    bad = info != 0
-    if bool(bad.any()):
-        step[bad] = -torch.linalg.solve(A[bad], gt[bad][..., None])[..., 0]
+    indefinite = info != 0
+    if bool(indefinite.any()):
+        step[indefinite] = -torch.linalg.solve(A[indefinite], gt[indefinite][..., None])[..., 0]
     return (step * keep).numpy()
 
 

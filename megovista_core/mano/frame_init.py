@@ -161,7 +161,6 @@ def _init_frames(tracks: Sequence[FrameDetections], wrist_ranges: WristRanges | 
         rest_op = layer.rest_joints()[0].detach().cpu().numpy().astype(np.float64)[OPENPOSE_FROM_MANO21]
         pp = palm_poses(model, kp, rest_op[PALM_JOINTS] - rest_op[0], min_conf=params.keypoint_conf)
         use = enough & pp.ok
-        res.palm_range_m[fidx[use]] = np.linalg.norm(pp.wrist[use, 0], axis=1)
         r = np.full(len(pick), np.nan)
         c = np.ones(len(pick))
         for i, (f, h) in enumerate(pick):
@@ -175,6 +174,7 @@ def _init_frames(tracks: Sequence[FrameDetections], wrist_ranges: WristRanges | 
             W = pp.wrist[idx].copy()
             known = np.isfinite(r[idx])
             norm = np.linalg.norm(W, axis=2)
+            res.palm_range_m[fidx[idx]] = norm[:, 0]   # the best candidate's, at the mean size
             W[known] *= (r[idx][known][:, None] / np.maximum(norm[known], 1e-9))[:, :, None]
             pose0, _ = lift_hand_pose(model, kp[idx], pp.R[idx], W, rest_op, side, np.radians(RELAXED_DEG),
                                       params.fit.w_rom, params.fit.w_prior, params.fit.prior_sigma_deg)

@@ -305,8 +305,8 @@ def _range_fits_size(r: Array, palm_r: Array, measured: BoolArray, cfg: Selectio
     """
     ok = np.ones(len(r), bool)
     none = np.full(len(r), np.nan)
-    both = measured & np.isfinite(palm_r) & (palm_r > 0)
-    idx = np.flatnonzero(both)
+    has_palm = np.isfinite(palm_r) & (palm_r > 0)
+    idx = np.flatnonzero(measured & has_palm)
     if cfg.depth_size_window == 0 or len(idx) < cfg.depth_size_min_frames:
         return ok, none
     dev = np.log(r[idx] / palm_r[idx])
@@ -314,7 +314,7 @@ def _range_fits_size(r: Array, palm_r: Array, measured: BoolArray, cfg: Selectio
     ok[idx] = np.abs(_running_median(dev - size, cfg.depth_size_window)) <= cfg.depth_size_tolerance
     # The palm's range is noisy frame to frame (a few per cent at 800², ten at 256²): smoothed
     # the same way before it stands in for a measurement.
-    have = np.flatnonzero(np.isfinite(palm_r) & (palm_r > 0))
+    have = np.flatnonzero(has_palm)
     implied = none.copy()
     implied[have] = np.exp(_running_median(np.log(palm_r[have]), cfg.depth_size_window) + size)
     return ok, implied
