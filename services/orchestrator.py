@@ -249,13 +249,20 @@ def _record_qc(ctx: ServiceContext, s: Session, ep: Episode, run: StageRun) -> Q
 def publish(ctx: ServiceContext, episode_id: str, allowed_from: tuple[str, ...]) -> str | None:
     """Assemble the label folder from the stages' artifacts, store it, mark ``published``.
 
-    The label files are written before the state changes, so ``published`` always has its
-    labels; two concurrent publishers overwrite the same files in place (never a moment without
-    them, so a download racing the second one reads a whole folder) and only one changes the state.
+    The folder is assembled from the runs read at the start; it is stored and the state changed
+    only while this call holds the episode's row (a conditional update taken first, so a
+    restart or a second publisher waits) and only if those runs are still the episode's
+    succeeded runs. A publisher that a restart overtook (it read the old runs, the restart reset
+    them) so stores nothing and publishes nothing: the restarted run publishes its own labels.
+    ``published`` always has its labels, and a download racing a publisher reads a whole folder.
     """
     with ctx.db.session() as s:
-        runs = {n: (r.input_hash, r.artifact_key) for n, r in runs_of(s, episode_id).items()}
+        runs = _run_keys(s, episode_id)
+    if any(runs.get(n) is None for n in ctx.plan.stages):
+        return None
     prefix = keys.labels_prefix(episode_id)
+    outbox = Outbox()
+    moved = False
     with tempfile.TemporaryDirectory(prefix="megovista-publish-", dir=_scratch(ctx)) as tmp:
         core_runs = {}
         for name in ctx.plan.stages:
@@ -266,17 +273,27 @@ def publish(ctx: ServiceContext, episode_id: str, allowed_from: tuple[str, ...])
             core_runs[name] = CoreStageRun(name, input_hash, folder, True, manifest)
         out = Path(tmp) / "labels"
         publish_labels(ctx.plan, core_runs, out)
-        ctx.store.replace_folder(out, prefix)
-    outbox = Outbox()
-    with ctx.db.session() as s:
-        ep = s.get(Episode, episode_id)
-        now = utcnow()
-        moved = set_state(s, ep, PUBLISHED, allowed_from, published_at=now, finished_at=now,
-                          publish_count=Episode.publish_count + 1, last_error=None)
-        if moved:
-            outbox.webhooks.append(webhooks.enqueue(s, ep, PUBLISHED))
+        with ctx.db.session() as s:
+            now = utcnow()
+            held = s.execute(update(Episode).where(Episode.id == episode_id, Episode.state.in_(allowed_from))
+                             .values(updated_at=now).execution_options(synchronize_session=False))
+            if held.rowcount != 1 or _run_keys(s, episode_id) != runs:
+                log.info("episode %s: not publishing (its state or its runs changed meanwhile)", episode_id)
+                return None
+            ctx.store.replace_folder(out, prefix)
+            ep = s.get(Episode, episode_id)
+            moved = set_state(s, ep, PUBLISHED, allowed_from, published_at=now, finished_at=now,
+                              publish_count=Episode.publish_count + 1, last_error=None)
+            if moved:
+                outbox.webhooks.append(webhooks.enqueue(s, ep, PUBLISHED))
     outbox.flush(ctx)
     return PUBLISHED if moved else None
+
+
+def _run_keys(s: Session, episode_id: str) -> dict[str, tuple[str | None, str | None] | None]:
+    """Each stage's (input hash, artifact key) if it succeeded, else None."""
+    return {n: (r.input_hash, r.artifact_key) if r.status == SUCCEEDED else None
+            for n, r in runs_of(s, episode_id).items()}
 
 
 def _scratch(ctx: ServiceContext) -> Path:
@@ -331,7 +348,7 @@ def restart(ctx: ServiceContext, episode_id: str, from_stage: str | None = None,
     """
     outbox = Outbox()
     with ctx.db.session() as s:
-        ep = s.get(Episode, episode_id)
+        ep = s.get(Episode, episode_id, with_for_update=True)  # a publisher finishes first
         if ep.state not in TERMINAL_STATES:
             raise Conflict(f"episode {ep.id} is {ep.state}; cancel it or wait for it to finish "
                            "before a restart", field="state")

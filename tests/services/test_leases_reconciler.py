@@ -94,6 +94,38 @@ def test_each_stage_is_dispatched_once_however_often_advance_runs(env) -> None:
         assert s.get(Episode, eid).publish_count == 1
 
 
+def test_a_publisher_overtaken_by_a_restart_publishes_nothing(env, monkeypatch) -> None:
+    """A second publisher of the first run (a duplicate finish) still assembling when a restart
+    resets the runs stores no labels and changes no state; the restarted run publishes its own."""
+    from services.models import ACTIVE_STATES
+    from services.storage import keys
+
+    ctx, box, eid = env
+    _deliver_all(ctx, box)
+    labels = keys.labels_prefix(eid)
+    first = {k: ctx.store.get_bytes(k) for k in ctx.store.list(labels)}
+    qc_before = _run(ctx, eid, "qc").input_hash
+    download, restarted = ctx.store.download_folder, []
+
+    def restart_meanwhile(prefix, folder):
+        if not restarted:
+            restarted.append(orchestrator.restart(ctx, eid, "motion", {"qc": {"gates": {"min_frames": 3}}}))
+        return download(prefix, folder)
+
+    monkeypatch.setattr(ctx.store, "download_folder", restart_meanwhile)
+    assert orchestrator.publish(ctx, eid, allowed_from=ACTIVE_STATES) is None
+    monkeypatch.undo()
+    with ctx.db.session() as s:
+        ep = s.get(Episode, eid)
+        assert restarted and ep.state == "queued" and ep.publish_count == 1
+    assert {k: ctx.store.get_bytes(k) for k in ctx.store.list(labels)} == first
+    _deliver_all(ctx, box)
+    with ctx.db.session() as s:
+        ep = s.get(Episode, eid)
+        assert ep.state == "published" and ep.publish_count == 2
+    assert _run(ctx, eid, "qc").input_hash != qc_before
+
+
 def test_a_leased_run_is_not_run_twice_and_a_lost_lease_records_nothing(env) -> None:
     ctx, box, eid = env
     box.take()
