@@ -197,28 +197,38 @@ def place_sides(frames: list[FrameDetections], hand_of: dict[int, str], margin_o
                 params: TrackerParams) -> int:
     """Two wearer tracks that share frames and claim one side: the one lying on the free side
     of the other in the image (a left hand left of the right one) takes that side when its
-    vote margin is below ``placed_handedness``. Changes ``frames`` and ``hand_of`` in place.
+    vote margin is below ``placed_handedness``, or when the two lie apart, consistently, with
+    the free side free (``placed_separation``). Changes ``frames`` and ``hand_of`` in place.
 
     Returns:
         The number of detections whose handedness changed.
     """
     wrist_u: dict[int, dict[int, float]] = {}
+    diag: dict[int, dict[int, float]] = {}
     for f, fr in enumerate(frames):
         for h in fr.hands:
             if h.owner == "wearer":
                 wrist_u.setdefault(h.track, {})[f] = float(h.keypoints[0, 0])
+                diag.setdefault(h.track, {})[f] = float(h.diagonal)
     flipped: set[int] = set()
     for a, b in combinations(sorted(wrist_u), 2):
         if hand_of[a] != hand_of[b] or a in flipped or b in flipped:
             continue
-        shared = wrist_u[a].keys() & wrist_u[b].keys()
+        shared = sorted(wrist_u[a].keys() & wrist_u[b].keys())
         if len(shared) < params.min_wearer_frames:
             continue
         other = "left" if hand_of[a] == "right" else "right"
-        du = float(np.mean([wrist_u[a][f] - wrist_u[b][f] for f in shared]))   # a right of b: > 0
+        du = np.array([wrist_u[a][f] - wrist_u[b][f] for f in shared])   # a right of b: > 0
         # the one lying on the free side's side of the other may take it, if its vote is weak
-        mover = a if (du < 0) == (other == "left") else b
-        if margin_of[mover] < params.placed_handedness:
+        mover = a if (float(du.mean()) < 0) == (other == "left") else b
+        ok = margin_of[mover] < params.placed_handedness
+        if not ok and params.placed_separation > 0:
+            on_side = float(np.mean((du < 0) == (mover == a if other == "left" else mover == b)))
+            size = float(np.median([0.5 * (diag[a][f] + diag[b][f]) for f in shared]))
+            held = {f for t, us in wrist_u.items() if t not in (a, b) and hand_of[t] == other for f in us}
+            ok = (on_side >= params.placed_consistency and not held.intersection(shared)
+                  and abs(float(np.median(du))) >= params.placed_separation * size)
+        if ok:
             hand_of[mover] = other
             flipped.add(mover)
     n = 0
@@ -311,13 +321,22 @@ def finalize(frames: Sequence[FrameDetections], track_ids: list[list[int]], feat
             if len(claim) <= 1:
                 continue
             claim.sort(key=lambda i: -wearer_score[(f, i)])
+            other = "left" if side == "right" else "right"
+            free = not any(g.owner == "wearer" and g.handedness == other for g in fr.hands)
+            if free and len(claim) == 2 and params.placed_separation > 0:
+                # two hands apart: the one on the free side's side takes it (place_sides' rule)
+                a, b = (fr.hands[i] for i in claim)
+                du = float(a.keypoints[0, 0] - b.keypoints[0, 0])
+                if abs(du) >= params.placed_separation * 0.5 * (a.diagonal + b.diagonal):
+                    (a if (du < 0) == (other == "left") else b).handedness = other
+                    n_swapped += 1
+                    continue
             for i in claim[1:]:
                 h = fr.hands[i]
-                other = "left" if side == "right" else "right"
-                free = not any(g.owner == "wearer" and g.handedness == other for g in fr.hands)
                 if free and margin_of.get(h.track, 1.0) < params.weak_handedness:
                     h.handedness = other
                     n_swapped += 1
+                    free = False
                 else:
                     h.owner = "other"
                     n_demoted += 1

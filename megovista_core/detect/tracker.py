@@ -43,7 +43,15 @@ class TrackerParams(Params):
         weak_handedness: a vote margin (|Σ±score| / Σscore) below this is weak.
         placed_handedness: when two wearer hands claim one side, the one lying on the free
             side of the other (a left hand left of the right one, in the image) takes that side
-            if its vote margin is below this.
+            if its vote margin is below this ...
+        placed_separation: ... or, whatever its margin, if it lies on that side in at least
+            ``placed_consistency`` of their shared frames, by a median of at least this many
+            box diagonals (two hands apart, not one hand seen twice), and no third wearer
+            hand holds the free side there. Ownership already judged both the wearer's; of
+            the two cues left, where the hands are is the firmer one on head-worn footage
+            (the network's handedness and the seen-from-behind chirality both flip for a hand
+            turned palm up). 0: margins only.
+        placed_consistency: see ``placed_separation``.
         one_track_per_wearer_hand: give all of the wearer's left-hand detections one track id
             and all right-hand ones another (the tracker's fragments are counted in the summary).
         w_forearm: cost per π of angle between the track's and the detection's 3D forearm
@@ -73,6 +81,8 @@ class TrackerParams(Params):
     fill_gap_s: float = 0.25
     weak_handedness: float = 0.3
     placed_handedness: float = 0.7
+    placed_separation: float = 0.5
+    placed_consistency: float = 0.9
     one_track_per_wearer_hand: bool = True
     w_forearm: float = 0.8
     w_owner: float = 0.5

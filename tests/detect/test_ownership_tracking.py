@@ -136,3 +136,26 @@ def test_one_wearer_hand_per_side() -> None:
     for fr in res.frames:
         sides = [h.handedness for h in fr.hands if h.owner == "wearer"]
         assert len(sides) == len(set(sides))
+
+
+def test_two_hands_apart_that_claim_one_side_are_placed_by_where_they_are() -> None:
+    """The wearer's right hand turned palm up reads as a left hand, confidently, all along
+    (the network and the seen-from-behind chirality both flip): it is not made someone else's
+    but takes the free side, because it lies right of the other one."""
+    model = make_synth(SimConfig(seed=1, seconds=0.1, fps=30.0, width=800, height=800)).episode.device.calibration.mid.model
+    frames = [FrameDetections(f, [_det(250 + f, 600, "left", 0.9), _det(480 + f, 600, "left", 0.95)])
+              for f in range(30)]
+    res = track_and_assign(frames, model, 30.0)
+    assert res.n_demoted == 0
+    for fr in res.frames:
+        wearer = sorted((h.keypoints[0, 0], h.handedness) for h in fr.hands if h.owner == "wearer")
+        assert [s for _, s in wearer] == ["left", "right"]
+
+
+def test_one_hand_seen_twice_is_not_given_the_free_side() -> None:
+    model = make_synth(SimConfig(seed=1, seconds=0.1, fps=30.0, width=800, height=800)).episode.device.calibration.mid.model
+    frames = [FrameDetections(f, [_det(380 + f, 600, "left", 0.9), _det(392 + f, 604, "left", 0.9)])
+              for f in range(30)]
+    res = track_and_assign(frames, model, 30.0)
+    for fr in res.frames:
+        assert [h.handedness for h in fr.hands if h.owner == "wearer"] in (["left"], [])
