@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from megovista_core.depth.stage import HANDS_FILE as DEPTH_HANDS_FILE
-from megovista_core.detect.detections import TRACKS_FILE, read_tracks
+from megovista_core.detect.detections import TRACKS_FILE, FrameDetections, read_tracks
 from megovista_core.head.stage import TRAJECTORY_FILE, read_trajectory
 from megovista_core.labels.hands_table import HandTrack, write_hands_csv
 from megovista_core.labels.npz import save_npz
@@ -26,7 +26,7 @@ from megovista_core.mano.frame_init import InitParams, WristRanges, init_frames
 from megovista_core.mano.layer import hand_layer
 from megovista_core.mano.optimise import OptimiseConfig, optimise_sequence
 from megovista_core.mano.optimise.observations import HandObservations, SequenceObservations
-from megovista_core.params import Params
+from megovista_core.params import Params, bad
 from megovista_core.progress import Progress
 from megovista_core.recording.reader import Recording
 from megovista_core.stage import StageInputs, StageResult, StageSpec, UserInput, register
@@ -59,11 +59,49 @@ class ManoParams(Params):
         wrist_surface_offset_m: the depth stage measures the skin at the wrist's pixel
             (DESIGN 4.4); the wrist joint lies this much further along the ray (about half
             the wrist's thickness; measured 11–34 mm, median 22 mm, on the simulator).
+        occluded_range_margin: a wearer wrist's range is not used where its pixel lies in
+            another tracked hand's box (the wearer's other hand crossing in front, a
+            bystander's) unless the range is at least this fraction nearer than that hand's
+            own range: the surface measured there may be the other hand's (its fingers lie
+            behind its wrist). None: every range is used.
     """
 
     init: InitParams = field(default_factory=InitParams)
     optimise: OptimiseConfig = field(default_factory=OptimiseConfig)
     wrist_surface_offset_m: float = 0.02
+    occluded_range_margin: float | None = 0.05
+
+    def validate(self) -> None:
+        if self.occluded_range_margin is not None and not 0 <= self.occluded_range_margin < 1:
+            raise bad("occluded_range_margin", "must be in [0, 1) or None")
+
+
+def unoccluded_ranges(tracks: list[FrameDetections], ranges: WristRanges, margin: float
+                      ) -> tuple[WristRanges, int]:
+    """The depth stage's wrist ranges less those of wearer hands whose wrist pixel lies in
+    another tracked hand's box, unless the range is at least ``margin`` nearer than that
+    hand's own (``ManoParams.occluded_range_margin``).
+
+    Returns:
+        (the ranges kept, how many wearer ranges were dropped).
+    """
+    table = dict(ranges.table)
+    dropped = 0
+    for fr in tracks:
+        for h in fr.hands:
+            mine = ranges.get(fr.timestamp_ns, h.track)
+            if h.owner != "wearer" or mine is None:
+                continue
+            u, v = float(h.keypoints[0, 0]), float(h.keypoints[0, 1])
+            for g in fr.hands:
+                if g is h or g.track == h.track or not (g.bbox[0] <= u <= g.bbox[2] and g.bbox[1] <= v <= g.bbox[3]):
+                    continue
+                theirs = ranges.get(fr.timestamp_ns, g.track)
+                if theirs is None or mine[0] > (1.0 - margin) * theirs[0]:
+                    del table[(int(fr.timestamp_ns), int(h.track))]
+                    dropped += 1
+                    break
+    return WristRanges(table), dropped
 
 
 def joint_ranges(ranges: WristRanges, offset_m: float) -> WristRanges:
@@ -128,8 +166,11 @@ def run(params: ManoParams, inputs: StageInputs, workdir: Path, progress: Progre
         calib = rec.calibration
         ts = rec.frame_timestamps_ns
     tracks = read_tracks(inputs.deps["detect"] / TRACKS_FILE, ts)
-    ranges = joint_ranges(WristRanges.read_csv(inputs.deps["depth"] / DEPTH_HANDS_FILE),
-                          params.wrist_surface_offset_m)
+    ranges = WristRanges.read_csv(inputs.deps["depth"] / DEPTH_HANDS_FILE)
+    occluded = 0
+    if params.occluded_range_margin is not None:
+        ranges, occluded = unoccluded_ranges(tracks, ranges, params.occluded_range_margin)
+    ranges = joint_ranges(ranges, params.wrist_surface_offset_m)
     traj = read_trajectory(inputs.deps["head"])
     mano_dir = inputs.user.get("mano_dir")
     layers = {side: hand_layer(side, mano_dir) for side in SIDES}
@@ -154,7 +195,8 @@ def run(params: ManoParams, inputs: StageInputs, workdir: Path, progress: Progre
     summary = {"model": layers["right"].source, "convergence": result.convergence.to_dict(),
                "init_valid_frames": {s: int(init[s].valid.sum()) for s in SIDES},
                "present_frames": {s: int(result.hands[s].present.sum()) for s in SIDES},
-               "observed_frames": {s: int(result.hands[s].observed.sum()) for s in SIDES}}
+               "observed_frames": {s: int(result.hands[s].observed.sum()) for s in SIDES},
+               "occluded_ranges_dropped": occluded}
     (workdir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2, default=float) + "\n")
     brief = {k: v for k, v in summary.items() if k != "convergence"}
     brief["converged"] = result.convergence.converged
