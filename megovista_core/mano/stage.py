@@ -13,6 +13,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Collection
 
 import numpy as np
 
@@ -59,11 +60,13 @@ class ManoParams(Params):
         wrist_surface_offset_m: the depth stage measures the skin at the wrist's pixel
             (DESIGN 4.4); the wrist joint lies this much further along the ray (about half
             the wrist's thickness; measured 11–34 mm, median 22 mm, on the simulator).
-        occluded_range_margin: a wearer wrist's range is not used where its pixel lies in
+        occluded_range_margin: a wearer wrist's range is covered where its pixel lies in
             another tracked hand's box (the wearer's other hand crossing in front, a
-            bystander's) unless the range is at least this fraction nearer than that hand's
+            bystander's) and the range is not at least this fraction nearer than that hand's
             own range: the surface measured there may be the other hand's (its fingers lie
-            behind its wrist). None: every range is used.
+            behind its wrist). The per-frame initialisation does not use a covered range; the
+            sequence optimiser only where it agrees with the hand's image size
+            (``SelectionConfig.occluded_size_tolerance``). None: no range is covered.
     """
 
     init: InitParams = field(default_factory=InitParams)
@@ -76,17 +79,11 @@ class ManoParams(Params):
             raise bad("occluded_range_margin", "must be in [0, 1) or None")
 
 
-def unoccluded_ranges(tracks: list[FrameDetections], ranges: WristRanges, margin: float
-                      ) -> tuple[WristRanges, int]:
-    """The depth stage's wrist ranges less those of wearer hands whose wrist pixel lies in
-    another tracked hand's box, unless the range is at least ``margin`` nearer than that
-    hand's own (``ManoParams.occluded_range_margin``).
-
-    Returns:
-        (the ranges kept, how many wearer ranges were dropped).
-    """
-    table = dict(ranges.table)
-    dropped = 0
+def covered_ranges(tracks: list[FrameDetections], ranges: WristRanges, margin: float) -> set[tuple[int, int]]:
+    """The (timestamp, track) of wearer ranges measured where another tracked hand's box
+    covers the wrist's pixel and the range is not at least ``margin`` nearer than that hand's
+    own (or it has none): ``ManoParams.occluded_range_margin``."""
+    out = set()
     for fr in tracks:
         for h in fr.hands:
             mine = ranges.get(fr.timestamp_ns, h.track)
@@ -98,10 +95,9 @@ def unoccluded_ranges(tracks: list[FrameDetections], ranges: WristRanges, margin
                     continue
                 theirs = ranges.get(fr.timestamp_ns, g.track)
                 if theirs is None or mine[0] > (1.0 - margin) * theirs[0]:
-                    del table[(int(fr.timestamp_ns), int(h.track))]
-                    dropped += 1
+                    out.add((int(fr.timestamp_ns), int(h.track)))
                     break
-    return WristRanges(table), dropped
+    return out
 
 
 def joint_ranges(ranges: WristRanges, offset_m: float) -> WristRanges:
@@ -109,8 +105,10 @@ def joint_ranges(ranges: WristRanges, offset_m: float) -> WristRanges:
     return WristRanges({k: (r + offset_m, c) for k, (r, c) in ranges.table.items()})
 
 
-def observations_from_tracks(tracks, ranges: WristRanges, timestamps_ns: np.ndarray) -> SequenceObservations:
-    """Per frame and wearer hand: keypoints, confidences, box, score and the wrist range."""
+def observations_from_tracks(tracks, ranges: WristRanges, timestamps_ns: np.ndarray,
+                             covered: Collection[tuple[int, int]] = ()) -> SequenceObservations:
+    """Per frame and wearer hand: keypoints, confidences, box, score and the wrist range
+    (flagged where ``covered`` holds its (timestamp, track))."""
     T = len(timestamps_ns)
     hands = {}
     for side in SIDES:
@@ -121,6 +119,7 @@ def observations_from_tracks(tracks, ranges: WristRanges, timestamps_ns: np.ndar
         score = np.ones(T)
         rng = np.full(T, np.nan)
         rconf = np.zeros(T)
+        occluded = np.zeros(T, bool)
         for f, fr in enumerate(tracks):
             for h in fr.hands:
                 if h.owner == "wearer" and h.handedness == side:
@@ -130,8 +129,10 @@ def observations_from_tracks(tracks, ranges: WristRanges, timestamps_ns: np.ndar
                     got = ranges.get(int(timestamps_ns[f]), int(h.track))
                     if got is not None:
                         rng[f], rconf[f] = got
+                        occluded[f] = (int(timestamps_ns[f]), int(h.track)) in covered
                     break
-        hands[side] = HandObservations(kp, conf, box, present, score, rng, rconf)
+        hands[side] = HandObservations(kp, conf, box, present, score, rng, rconf,
+                                       wrist_range_occluded=occluded)
     return SequenceObservations(timestamps_ns, hands)
 
 
@@ -166,22 +167,22 @@ def run(params: ManoParams, inputs: StageInputs, workdir: Path, progress: Progre
         calib = rec.calibration
         ts = rec.frame_timestamps_ns
     tracks = read_tracks(inputs.deps["detect"] / TRACKS_FILE, ts)
-    ranges = WristRanges.read_csv(inputs.deps["depth"] / DEPTH_HANDS_FILE)
-    occluded = 0
-    if params.occluded_range_margin is not None:
-        ranges, occluded = unoccluded_ranges(tracks, ranges, params.occluded_range_margin)
-    ranges = joint_ranges(ranges, params.wrist_surface_offset_m)
+    measured = WristRanges.read_csv(inputs.deps["depth"] / DEPTH_HANDS_FILE)
+    covered = (set() if params.occluded_range_margin is None
+               else covered_ranges(tracks, measured, params.occluded_range_margin))
+    ranges = joint_ranges(measured, params.wrist_surface_offset_m)
+    uncovered = WristRanges({k: v for k, v in ranges.table.items() if k not in covered})
     traj = read_trajectory(inputs.deps["head"])
     mano_dir = inputs.user.get("mano_dir")
     layers = {side: hand_layer(side, mano_dir) for side in SIDES}
     progress(0.02, "per-frame initialisation")
     t0 = time.perf_counter()
-    init = init_frames(tracks, ranges, calib, layers, params.init)
+    init = init_frames(tracks, uncovered, calib, layers, params.init)
     init_s = time.perf_counter() - t0
     mid0, world0 = init_tables(init, traj)
     write_hands_csv(workdir / INIT_MID_FILE, mid0)
     write_hands_csv(workdir / INIT_WORLD_FILE, world0)
-    obs = observations_from_tracks(tracks, ranges, ts)
+    obs = observations_from_tracks(tracks, ranges, ts, covered)
     progress(0.1, "sequence optimisation")
     result = optimise_sequence(obs, init, traj, calib, layers,
                                params.optimise, progress=lambda f, m="": progress(0.1 + 0.88 * f, m))
@@ -196,7 +197,7 @@ def run(params: ManoParams, inputs: StageInputs, workdir: Path, progress: Progre
                "init_valid_frames": {s: int(init[s].valid.sum()) for s in SIDES},
                "present_frames": {s: int(result.hands[s].present.sum()) for s in SIDES},
                "observed_frames": {s: int(result.hands[s].observed.sum()) for s in SIDES},
-               "occluded_ranges_dropped": occluded}
+               "covered_ranges": len(covered)}
     (workdir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2, default=float) + "\n")
     brief = {k: v for k, v in summary.items() if k != "convergence"}
     brief["converged"] = result.convergence.converged

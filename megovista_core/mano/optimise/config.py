@@ -142,6 +142,12 @@ class SelectionConfig(Params):
             other depth tests pass it; against the hand's image size it is tens of per cent
             off, while the palm's own noise (≈ 4 % a frame) averages out in the window.
         depth_size_window: see ``depth_size_tolerance`` (0: no size test).
+        occluded_size_tolerance: a range measured where another hand covers the wrist
+            (``HandObservations.wrist_range_occluded``) is used only where it is within this
+            (|log|) of the range the hand's image size implies, frame by frame; without a
+            size (no palm range), not at all. On the simulator's 40 s ep102 the left hand
+            crossing in front of the right one gave the right wrist ranges 12 % short for a
+            quarter of a second, which pass the running median of ``depth_size_tolerance``.
         depth_size_min_frames: the size test needs this many frames with both ranges.
         size_range_weight: where no range is accepted, the range the hand's image size implies
             (the palm's PnP range at the hand's size, smoothed like the size test) enters
@@ -181,6 +187,7 @@ class SelectionConfig(Params):
     depth_size_window: int = 5
     depth_size_min_frames: int = 15
     size_range_weight: float = 0.0
+    occluded_size_tolerance: float = 0.06
     spread_range: tuple[float, float] = (0.08, 0.6)
     bone_ratio_log_tol: float = 0.35
     lr_min_wrist_box_fraction: float = 0.2
@@ -192,6 +199,8 @@ class SelectionConfig(Params):
     def validate(self) -> None:
         if not self.depth_size_tolerance > 0:
             raise bad("depth_size_tolerance", "must be > 0")
+        if not self.occluded_size_tolerance > 0:
+            raise bad("occluded_size_tolerance", "must be > 0")
         if self.size_range_weight < 0:
             raise bad("size_range_weight", "must be >= 0 (0: none)")
         if self.depth_size_window < 0 or self.depth_size_min_frames < 1:

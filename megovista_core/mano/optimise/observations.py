@@ -50,6 +50,8 @@ class HandObservations:
             (1 where the depth stage does not report it).
         wrist_range_spread_m: (T,) dispersion of the depth samples around the wrist, metres
             (NaN where not reported).
+        wrist_range_occluded: (T,) another hand covers the wrist's pixel, nearer (the range
+            may be its surface; False where not reported).
     """
 
     keypoints: Array
@@ -61,6 +63,7 @@ class HandObservations:
     wrist_range_conf: Array | None = None
     wrist_valid_fraction: Array | None = None
     wrist_range_spread_m: Array | None = None
+    wrist_range_occluded: BoolArray | None = None
 
     def __post_init__(self) -> None:
         self.present = np.asarray(self.present, dtype=bool).reshape(-1)
@@ -74,6 +77,7 @@ class HandObservations:
         self.wrist_valid_fraction = _f64(self.wrist_valid_fraction, (T,), "wrist_valid_fraction", 1.0)
         self.wrist_range_spread_m = _f64(self.wrist_range_spread_m, (T,), "wrist_range_spread_m",
                                          np.nan)
+        self.wrist_range_occluded = _f64(self.wrist_range_occluded, (T,), "wrist_range_occluded", 0.0) > 0
 
     def __len__(self) -> int:
         return len(self.present)

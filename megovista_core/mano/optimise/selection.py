@@ -39,7 +39,7 @@ from megovista_core.mano.skeleton import OPENPOSE_PARENTS
 Array = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 CHECKS = ("detection", "spread", "bone_ratio", "depth_validity", "depth_dispersion",
-          "depth_init", "depth_size", "left_right")
+          "depth_init", "depth_size", "depth_occluded", "left_right")
 BONES = np.array([(int(OPENPOSE_PARENTS[j]), j) for j in range(1, 21)])
 BONE_OF = {j: j - 1 for j in range(1, 21)}  # the bone ending at joint j (rows of BONES)
 FINGERS = [[1, 2, 3, 4], [5, 6, 7, 8], [9, 10, 11, 12], [13, 14, 15, 16], [17, 18, 19, 20]]
@@ -267,6 +267,12 @@ def select_hand(obs: HandObservations, init: HandInit, camera: KannalaBrandt, la
     size_ok, size_r = _range_fits_size(r, init.palm_range_m, depth_ok, cfg)
     failed["depth_size"] = depth_ok & ~size_ok
     depth_ok &= size_ok
+    # Under another hand a range must also agree with the size frame by frame: the surface
+    # measured may be the other hand's, for long enough to pass the running median.
+    with np.errstate(invalid="ignore", divide="ignore"):
+        fits = np.abs(np.log(r / size_r)) <= cfg.occluded_size_tolerance
+    failed["depth_occluded"] = depth_ok & obs.wrist_range_occluded & ~fits
+    depth_ok &= ~failed["depth_occluded"]
 
     reproj_ok = detection & spread_ok & bone_ok
     kp_weight = np.where(reproj_ok[:, None] & usable, np.clip(obs.keypoint_conf, 0, 1), 0.0)

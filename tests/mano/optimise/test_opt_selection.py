@@ -178,6 +178,27 @@ def test_a_steady_range_on_another_surface_fails_the_size_test(small_problem, la
     assert not select_observations(obs, init, cam, layers, CFG)["right"].failed["depth_size"].any()
 
 
+def test_a_covered_range_is_used_only_where_it_fits_the_hand_size(small_problem, layers, rng) -> None:
+    """The other hand in front of the wrist: 12 % short, too little for the running size test,
+    but these ranges are flagged as covered and each must fit the size on its own."""
+    obs, init, true_r = _with_palm_ranges(small_problem, "right", 1.06, 0.02, rng)
+    cam = small_problem.calibration.mid.model
+    h = obs.hands["right"]
+    frames = np.flatnonzero(h.present & np.isfinite(h.wrist_range_m))
+    under = frames[len(frames) // 2 - 6: len(frames) // 2 + 6]
+    h.wrist_range_occluded[under] = True
+    s = select_observations(obs, init, cam, layers, CFG)["right"]
+    assert not s.failed["depth_occluded"].any()        # covered, but its own surface: kept
+    h.wrist_range_m[under] *= 0.88
+    s = select_observations(obs, init, cam, layers, CFG)["right"]
+    assert s.failed["depth_occluded"][under].all() and (s.depth_weight[under] == 0).all()
+    assert not s.failed["depth_size"][under].any()    # the running size test alone passes them
+    rest = np.setdiff1d(frames, under)
+    assert not s.failed["depth_occluded"][rest].any()
+    init["right"].palm_range_m = np.full(len(true_r), np.nan)   # no size: a covered range goes
+    assert (select_observations(obs, init, cam, layers, CFG)["right"].depth_weight[under] == 0).all()
+
+
 def test_frames_without_a_range_get_the_one_the_hand_size_implies(small_problem, layers, rng) -> None:
     obs, init, true_r = _with_palm_ranges(small_problem, "left", 0.95, 0.03, rng)
     cam = small_problem.calibration.mid.model
