@@ -279,6 +279,7 @@ def publish(ctx: ServiceContext, episode_id: str, allowed_from: tuple[str, ...])
                              .values(updated_at=now).execution_options(synchronize_session=False))
             if held.rowcount != 1 or _run_keys(s, episode_id) != runs:
                 log.info("episode %s: not publishing (its state or its runs changed meanwhile)", episode_id)
+                s.rollback()   # nothing of this call is kept
                 return None
             ctx.store.replace_folder(out, prefix)
             ep = s.get(Episode, episode_id)

@@ -193,6 +193,11 @@ def split_by_handedness(frames: Sequence[FrameDetections], track_ids: list[list[
     return out
 
 
+def _toward(du: float | Array, side: str) -> bool | NDArray[np.bool_]:
+    """Whether a hand ``du`` pixels right of another (wrist ``u``) lies on ``side`` of it."""
+    return du < 0 if side == "left" else du > 0
+
+
 def place_sides(frames: list[FrameDetections], hand_of: dict[int, str], margin_of: dict[int, float],
                 params: TrackerParams) -> int:
     """Two wearer tracks that share frames and claim one side: the one lying on the free side
@@ -219,14 +224,14 @@ def place_sides(frames: list[FrameDetections], hand_of: dict[int, str], margin_o
             continue
         other = "left" if hand_of[a] == "right" else "right"
         du = np.array([wrist_u[a][f] - wrist_u[b][f] for f in shared])   # a right of b: > 0
-        # the one lying on the free side's side of the other may take it, if its vote is weak
-        mover = a if (float(du.mean()) < 0) == (other == "left") else b
+        # the one lying on the free side's side of the other may take it
+        mover, du = (a, du) if _toward(float(du.mean()), other) else (b, -du)
         ok = margin_of[mover] < params.placed_handedness
         if not ok and params.placed_separation > 0:
-            on_side = float(np.mean((du < 0) == (mover == a if other == "left" else mover == b)))
             size = float(np.median([0.5 * (diag[a][f] + diag[b][f]) for f in shared]))
-            held = {f for t, us in wrist_u.items() if t not in (a, b) and hand_of[t] == other for f in us}
-            ok = (on_side >= params.placed_consistency and not held.intersection(shared)
+            held = {f for t, us in wrist_u.items() if hand_of[t] == other for f in us}
+            ok = (float(np.mean(_toward(du, other))) >= params.placed_consistency
+                  and not held.intersection(shared)
                   and abs(float(np.median(du))) >= params.placed_separation * size)
         if ok:
             hand_of[mover] = other
@@ -328,7 +333,7 @@ def finalize(frames: Sequence[FrameDetections], track_ids: list[list[int]], feat
                 a, b = (fr.hands[i] for i in claim)
                 du = float(a.keypoints[0, 0] - b.keypoints[0, 0])
                 if abs(du) >= params.placed_separation * 0.5 * (a.diagonal + b.diagonal):
-                    (a if (du < 0) == (other == "left") else b).handedness = other
+                    (a if _toward(du, other) else b).handedness = other
                     n_swapped += 1
                     continue
             for i in claim[1:]:

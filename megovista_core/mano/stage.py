@@ -91,7 +91,7 @@ def covered_ranges(tracks: list[FrameDetections], ranges: WristRanges, margin: f
                 continue
             u, v = float(h.keypoints[0, 0]), float(h.keypoints[0, 1])
             for g in fr.hands:
-                if g is h or g.track == h.track or not (g.bbox[0] <= u <= g.bbox[2] and g.bbox[1] <= v <= g.bbox[3]):
+                if g is h or not (g.bbox[0] <= u <= g.bbox[2] and g.bbox[1] <= v <= g.bbox[3]):
                     continue
                 theirs = ranges.get(fr.timestamp_ns, g.track)
                 if theirs is None or mine[0] > (1.0 - margin) * theirs[0]:
