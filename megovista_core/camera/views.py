@@ -123,18 +123,21 @@ class ViewLayout(Params):
 
     Attributes:
         directions_deg: (yaw, pitch) per view in the fisheye frame, degrees (pitch + is
-            towards the image bottom).
+            towards the image bottom). The default looks at the centre, the lower left and
+            right field and straight down, where the wearer's hands hold things (the
+            zoomed tiles of the palm detector, at 0.6 of the field, then cover the lower centre
+            too).
         fov_deg: each view's field of view, degrees.
         size: each view's width and height, pixels.
     """
 
-    directions_deg: tuple[tuple[float, float], ...] = ((0.0, 0.0), (-48.0, 38.0), (48.0, 38.0))
+    directions_deg: tuple[tuple[float, float], ...] = ((0.0, 0.0), (-48.0, 38.0), (48.0, 38.0), (0.0, 45.0))
     fov_deg: float = 100.0
     size: int = 320
 
 
 def lower_field_views(layout: ViewLayout = ViewLayout()) -> list[PerspectiveView]:
-    """The views of a layout (default: the centre and the lower left and right field)."""
+    """The views of a layout (default: the centre, the lower left and right field, below)."""
     return [PerspectiveView(view_rotation(y, p), layout.size, layout.fov_deg, f"yaw{y:+.0f}_pitch{p:+.0f}")
             for y, p in layout.directions_deg]
 

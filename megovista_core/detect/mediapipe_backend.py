@@ -68,6 +68,9 @@ class MediaPipeParams(Params):
         min_detection_confidence: palm-detector threshold.
         min_tracking_confidence: landmark presence below which a track ends (and a new palm is
             not confirmed).
+        min_tracked_keypoints: a track ends when fewer of its keypoints lie in the image (a new
+            hand needs 11); its crop is placed by those beyond the image's edge too, as long as
+            they lie in the lens' field.
         max_hands: live tracks at most (the wearer's two hands and bystanders').
         palm_interval_s: the palm detector sweeps every view (and one zoomed tile) this often.
         expected_hands: while fewer tracks live, it also looks through ``palm_views_per_s``
@@ -95,6 +98,7 @@ class MediaPipeParams(Params):
     static_image_mode: bool = False
     min_detection_confidence: float = 0.5
     min_tracking_confidence: float = 0.5
+    min_tracked_keypoints: int = 6
     max_hands: int = 4
     expected_hands: int = 2
     palm_views_per_s: float = 60.0
@@ -207,13 +211,32 @@ class Crop:
 
 
 @dataclass
+class _Hit:
+    """The landmark model's answer on one crop: its landmarks, the keypoints in camera pixels,
+    which of them lie inside the image (``ok``) and inside the lens' field (``lens``; beyond
+    the image's edge they are projections still)."""
+
+    crop: Crop
+    lm: Landmarks
+    uv: Array
+    ok: NDArray[np.bool_]
+    lens: NDArray[np.bool_]
+
+    @property
+    def in_crop(self) -> NDArray[np.bool_]:
+        return np.all((self.lm.uv >= -0.5) & (self.lm.uv < LANDMARK_SIZE - 0.5), axis=1)
+
+
+@dataclass
 class _Track:
-    """A live hand: its last crop and landmarks (camera pixels, validity, inside the crop), its
-    presence, and its handedness log-odds summed over its frames and of the last frame."""
+    """A live hand: its last crop and landmarks (camera pixels; inside the image, inside the
+    lens' field, inside the crop), its presence, and its handedness log-odds summed over its
+    frames and of the last frame."""
 
     crop: Crop
     uv: Array
     ok: NDArray[np.bool_]
+    lens: NDArray[np.bool_]
     in_crop: NDArray[np.bool_]
     presence: float
     right_evidence: float
@@ -299,14 +322,14 @@ class MediaPipeDetector:
         self.close()
 
     # ------------------------------------------------------------------ steps
-    def _landmark(self, image: NDArray[np.uint8], crop: Crop) -> tuple[Landmarks, Array, NDArray[np.bool_]]:
+    def _landmark(self, image: NDArray[np.uint8], crop: Crop) -> _Hit:
         patch = crop.render(image, self.model)
         if self.params.clahe:
             patch = equalize(patch)
         self.stats["landmark_runs"] += 1
         lm = self.landmarks(cv2.cvtColor(patch, cv2.COLOR_BGR2RGB))
-        uv, ok = crop.to_image(lm.uv, self.model)
-        return lm, uv, ok & self.model.in_image(uv)
+        uv, lens = crop.to_image(lm.uv, self.model)
+        return _Hit(crop, lm, uv, lens & self.model.in_image(uv), lens)
 
     def _crop_from_landmarks(self, uv: Array, ok: NDArray[np.bool_], turn: Array | None = None) -> Crop | None:
         rays, valid = self.model.unproject(uv)
@@ -360,10 +383,9 @@ class MediaPipeDetector:
         cross = (v1[0] * v2[1] - v1[1] * v2[0]) / max(float(np.linalg.norm(v1) * np.linalg.norm(v2)), 1e-9)
         return float(np.log(q / (1 - q))) + self.params.dorsal_weight * cross
 
-    def _new_track(self, crop: Crop, lm: Landmarks, uv: Array, ok: NDArray[np.bool_]) -> _Track:
-        inside = np.all((lm.uv >= -0.5) & (lm.uv < LANDMARK_SIZE - 0.5), axis=1)
-        e = self._right_evidence(lm)
-        return _Track(crop, uv, ok, inside, lm.presence, e, e, 1)
+    def _new_track(self, hit: _Hit) -> _Track:
+        e = self._right_evidence(hit.lm)
+        return _Track(hit.crop, hit.uv, hit.ok, hit.lens, hit.in_crop, hit.lm.presence, e, e, 1)
 
     def detect(self, image: NDArray[np.uint8] | None, timestamp_ns: int = 0, index: int = 0,
                seeds: list[Array] | None = None, turn: Array | None = None) -> list[HandDetection]:
@@ -393,15 +415,17 @@ class MediaPipeDetector:
         # 1. follow the live tracks
         kept: list[_Track] = []
         for tr in self._tracks:
-            crop = self._crop_from_landmarks(tr.uv, tr.ok, turn)
+            # Keypoints beyond the image's edge but inside the lens' field still place the crop:
+            # a hand that leaves the image partly is followed while enough of it stays in view.
+            crop = self._crop_from_landmarks(tr.uv, tr.lens, turn)
             if crop is None:
                 continue
-            lm, uv, ok = self._landmark(img, crop)
-            if lm.presence < p.min_tracking_confidence or ok.sum() < 11:
+            hit = self._landmark(img, crop)
+            if hit.lm.presence < p.min_tracking_confidence or hit.ok.sum() < p.min_tracked_keypoints:
                 continue
-            tr.crop, tr.uv, tr.ok, tr.presence = crop, uv, ok, lm.presence
-            tr.in_crop = np.all((lm.uv >= -0.5) & (lm.uv < LANDMARK_SIZE - 0.5), axis=1)
-            tr.last_evidence = self._right_evidence(lm)
+            tr.crop, tr.uv, tr.ok, tr.lens, tr.in_crop = hit.crop, hit.uv, hit.ok, hit.lens, hit.in_crop
+            tr.presence = hit.lm.presence
+            tr.last_evidence = self._right_evidence(hit.lm)
             tr.right_evidence += tr.last_evidence
             tr.frames += 1
             if any(self._same_hand(tr.uv, tr.ok, k.uv, k.ok) for k in kept):
@@ -416,8 +440,8 @@ class MediaPipeDetector:
             if self._is_tracked(0.5 * (box[:2] + box[2:])):
                 continue
             hit = self.in_box(img, box)
-            if hit is not None and not any(self._same_hand(hit[2], hit[3], t.uv, t.ok) for t in self._tracks):
-                self._tracks.append(self._new_track(*hit))
+            if hit is not None and not any(self._same_hand(hit.uv, hit.ok, t.uv, t.ok) for t in self._tracks):
+                self._tracks.append(self._new_track(hit))
         if len(self._tracks) < p.max_hands:
             sweep = (p.static_image_mode or self._last_palm_ns is None
                      or timestamp_ns - self._last_palm_ns >= p.palm_interval_s * 1e9)
@@ -441,28 +465,28 @@ class MediaPipeDetector:
         self._last_ns = int(timestamp_ns)
         return [self._detection(tr) for tr in self._tracks]
 
-    def _confirm(self, img: NDArray[np.uint8], crop: Crop) -> tuple[Crop, Landmarks, Array, NDArray[np.bool_]] | None:
+    def _confirm(self, img: NDArray[np.uint8], crop: Crop) -> _Hit | None:
         """The landmark model on a candidate crop, then once more on the crop its own landmarks
         predict (the crop tracking will see); None when no hand is present."""
         p = self.params
-        lm, uv, ok = self._landmark(img, crop)
-        if lm.presence < p.min_tracking_confidence or ok.sum() < 11:
+        hit = self._landmark(img, crop)
+        if hit.lm.presence < p.min_tracking_confidence or hit.ok.sum() < 11:
             return None
-        refined = self._crop_from_landmarks(uv, ok)
+        refined = self._crop_from_landmarks(hit.uv, hit.ok)
         if refined is not None:
-            lm2, uv2, ok2 = self._landmark(img, refined)
-            if lm2.presence >= p.min_tracking_confidence and ok2.sum() >= 11:
-                return refined, lm2, uv2, ok2
-        return crop, lm, uv, ok
+            again = self._landmark(img, refined)
+            if again.lm.presence >= p.min_tracking_confidence and again.ok.sum() >= 11:
+                return again
+        return hit
 
-    def in_box(self, image: NDArray[np.uint8], box: Array) -> tuple[Crop, Landmarks, Array, NDArray[np.bool_]] | None:
+    def in_box(self, image: NDArray[np.uint8], box: Array) -> _Hit | None:
         """The hand in a box of this camera's pixels, by the landmark model alone (top-down).
 
         The box's orientation is unknown: the crop (twice the box, square) is tried upright and
         turned by 90°, 180° and 270°, and the most present answer kept.
 
         Returns:
-            (crop, landmarks, keypoints in camera pixels, their validity), or None.
+            The most present answer, or None.
         """
         img = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
         box = np.asarray(box, dtype=np.float64)
@@ -480,7 +504,7 @@ class MediaPipeDetector:
             t = rays @ R
             half = float(np.abs(t[:, :2] / t[:, 2:3]).max())
             hit = self._confirm(img, Crop(R, max(half * 2.0, 1e-3)))
-            if hit is not None and (best is None or hit[1].presence > best[1].presence):
+            if hit is not None and (best is None or hit.lm.presence > best.lm.presence):
                 best = hit
         return best
 
@@ -502,9 +526,9 @@ class MediaPipeDetector:
             if not ok or self._is_tracked(centre):
                 continue
             hit = self._confirm(img, self._crop_from_palm(view, palm))
-            if hit is None or any(self._same_hand(hit[2], hit[3], t.uv, t.ok) for t in self._tracks):
+            if hit is None or any(self._same_hand(hit.uv, hit.ok, t.uv, t.ok) for t in self._tracks):
                 continue
-            self._tracks.append(self._new_track(*hit))
+            self._tracks.append(self._new_track(hit))
 
     def _detection(self, tr: _Track) -> HandDetection:
         m = self.model
@@ -544,8 +568,7 @@ class PerspectiveLandmarker:
         hit = det.in_box(image_bgr, box)
         if hit is None:
             return None
-        _, lm, uv, _ = hit
-        return ViewHand(uv, "right" if det._right_evidence(lm) >= 0 else "left", lm.presence)
+        return ViewHand(hit.uv, "right" if det._right_evidence(hit.lm) >= 0 else "left", hit.lm.presence)
 
     def close(self) -> None:
         self._det = {}

@@ -108,6 +108,6 @@ def test_mediapipe_backend_runs_on_a_fisheye_frame(mid_camera: KannalaBrandt) ->
     from megovista_core.detect.mediapipe_backend import MediaPipeDetector, MediaPipeParams
 
     with MediaPipeDetector(mid_camera, MediaPipeParams(static_image_mode=True)) as det:
-        assert len(det.views) == 3
+        assert len(det.views) == 4   # centre, lower left, lower right, below
         out = det.detect(np.full((800, 800, 3), 90, np.uint8))
     assert out == []

@@ -72,6 +72,51 @@ def test_aria_fisheye_clip_against_the_device_tracker() -> None:
     assert r["matched"] >= 12 and r["mean_keypoint_distance_px"] < 15.0, r
 
 
+def test_a_hand_leaving_the_image_is_followed_while_enough_of_it_stays() -> None:
+    """A real hand photograph slides out of the frame wrist first. Tracking only (the palm
+    detector runs on the first frame alone): the track goes on after the wrist has left, placed
+    by its keypoints beyond the edge, and its keypoints stay on the hand. (Before, a track ended
+    with its wrist: 0 of these frames.)"""
+    if not MM.is_dir():
+        pytest.skip(f"real hand images absent ({MM})")
+    import cv2
+    import numpy as np
+
+    from benchmarks.realdata import load_coco_hands
+    from megovista_core.camera.pinhole import Pinhole
+    from megovista_core.detect.mediapipe_backend import MediaPipeDetector, MediaPipeParams
+
+    params = MediaPipeParams(min_detection_confidence=0.3, expected_hands=1, palm_views_per_s=0.0,
+                             palm_interval_s=1e3)
+    followed = 0
+    items = load_coco_hands(MM / "freihand", "test_freihand.json")[:8]
+    for it in items:
+        img = cv2.resize(cv2.imread(str(it.image)), None, fx=2, fy=2)
+        kp = it.keypoints[:, :2] * 2 + 0.5
+        H, W = img.shape[:2]
+        d = (kp[0] - kp.mean(0)) / np.linalg.norm(kp[0] - kp.mean(0))   # wrist first
+        size = float(np.linalg.norm(kp.max(0) - kp.min(0)))
+        det = MediaPipeDetector(Pinhole.from_fov(W, H, 60.0), params)
+        good_after = 0
+        after = 0
+        for k, t in enumerate(np.arange(0.0, 400.0, 6.0)):
+            frame = cv2.warpAffine(img, np.float32([[1, 0, t * d[0]], [0, 1, t * d[1]]]), (W, H),
+                                   borderValue=(114, 114, 114))
+            lab = kp + t * d
+            inside = ((lab >= 0) & (lab < [W, H])).all(1)
+            hands = det.detect(frame, int(k * 1e9 / 30), k)
+            if inside[0]:
+                continue
+            after += 1
+            err = min((float(np.linalg.norm(h.keypoints[inside, :2] - lab[inside], axis=1).mean()) for h in hands),
+                      default=np.inf)
+            good_after += err < 0.25 * size
+            if after == 10:
+                break
+        followed += good_after >= 8
+    assert followed >= 6, f"{followed} of {len(items)} hands followed out of the frame"
+
+
 def test_interhand_labels_are_the_projected_3d_joints_in_openpose_order() -> None:
     if not (MM / "interhand2.6m").is_dir():
         pytest.skip(f"InterHand2.6M crops absent ({MM / 'interhand2.6m'})")
