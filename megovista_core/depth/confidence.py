@@ -93,6 +93,13 @@ def texture_confidence(gray: NDArray, params: ConfidenceParams) -> NDArray[np.fl
     return e / (e + n2)
 
 
+def _nan_to(x: NDArray[np.float32], value: float) -> NDArray[np.float32]:
+    """A float32 copy of ``x`` with NaN replaced by ``value`` (the maps hold no infinities)."""
+    out = np.array(x, dtype=F32)
+    np.copyto(out, F32(value), where=np.isnan(out))
+    return out
+
+
 def warp_partner(partner: NDArray, disparity: NDArray[np.float32], x0: int = 0) -> NDArray:
     """The partner image sampled at ``(x0 + x − d, y)`` for every reference pixel (bilinear).
 
@@ -102,7 +109,7 @@ def warp_partner(partner: NDArray, disparity: NDArray[np.float32], x0: int = 0) 
         x0: the reference column of ``disparity``'s first column.
     """
     H, W = disparity.shape
-    xs = np.arange(x0, x0 + W, dtype=F32)[None, :] - np.nan_to_num(disparity, nan=-1e4)
+    xs = np.arange(x0, x0 + W, dtype=F32)[None, :] - _nan_to(disparity, -1e4)
     ys = np.broadcast_to(np.arange(H, dtype=F32)[:, None], (H, W))
     return cv2.remap(partner, xs.astype(F32), np.ascontiguousarray(ys), cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_CONSTANT)
@@ -150,7 +157,7 @@ def edge_confidence(disparity: NDArray[np.float32], params: ConfidenceParams) ->
     hi = cv2.dilate(np.where(valid, disparity, F32(-1e6)).astype(F32), k)
     lo = cv2.erode(np.where(valid, disparity, F32(1e6)).astype(F32), k)
     spread = np.maximum(hi - lo, F32(0.0))
-    tol = F32(params.edge_rel) * np.nan_to_num(disparity, nan=0.0) + F32(0.5)
+    tol = F32(params.edge_rel) * _nan_to(disparity, 0.0) + F32(0.5)
     return np.exp(-(spread / tol) ** 2).astype(F32)
 
 
@@ -191,7 +198,7 @@ def refine_subpixel(ref: NDArray, partner: NDArray, disparity: NDArray[np.float3
     k = (window, window)
     ys = np.ascontiguousarray(np.broadcast_to(np.arange(H, dtype=F32)[:, None], (H, W)))
     cols = np.arange(x0, x0 + W, dtype=F32)[None, :]
-    start = np.nan_to_num(disparity, nan=0.0).astype(F32)
+    start = _nan_to(disparity, 0.0).astype(F32)
     d = start.copy()
     a0 = a - cv2.boxFilter(a, cv2.CV_32F, k)
     for _ in range(iterations):
@@ -223,7 +230,7 @@ def lr_consistency(disp_ref: NDArray[np.float32], disp_partner: NDArray[np.float
     Returns:
         (H, W) float32 in [0, 1]; 0 where the residual exceeds ``lr_max_px`` or either is NaN.
     """
-    back = warp_partner(np.nan_to_num(disp_partner, nan=-1e3).astype(F32), disp_ref, x0)
+    back = warp_partner(_nan_to(disp_partner, -1e3), disp_ref, x0)
     # Bilinear reads across a disparity edge mix both sides; the residual catches that too.
     res = np.abs(back - disp_ref)
     c = np.exp(-(res / F32(params.lr_sigma_px)) ** 2)

@@ -67,6 +67,20 @@ def _weighted_median(x: NDArray, w: NDArray) -> float:
     return float(x[o][np.searchsorted(cw, 0.5 * cw[-1])])
 
 
+def _weighted_fit(A: NDArray[np.float64], z: NDArray[np.float64], w: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Weighted least squares ``argmin Σ w (A x − z)²``: the normal equations (at most 6
+    unknowns), SVD where they are singular."""
+    Aw = A * w[:, None]
+    try:
+        x = np.linalg.solve(Aw.T @ A, Aw.T @ z)
+        if np.all(np.isfinite(x)):
+            return x
+    except np.linalg.LinAlgError:
+        pass
+    sw = np.sqrt(w)
+    return np.linalg.lstsq(A * sw[:, None], z * sw, rcond=None)[0]
+
+
 def point_range(rng: NDArray[np.float32], conf: NDArray[np.float32], origin: tuple[int, int],
                 point: tuple[float, float], radius_px: float, params: PointParams) -> PointRange:
     """Estimate the range at ``point`` from a window of the fused map.
@@ -121,8 +135,7 @@ def point_range(rng: NDArray[np.float32], conf: NDArray[np.float32], origin: tup
     coef[0] = med
     scale = max(0.002 * med, 1e-4)
     for _ in range(6):
-        sw_ = np.sqrt(wts)
-        coef, *_ = np.linalg.lstsq(A * sw_[:, None], z * sw_, rcond=None)
+        coef = _weighted_fit(A, z, wts)
         res = z - A @ coef
         mad = 1.4826 * np.median(np.abs(res))
         s = max(4.685 * max(mad, scale), 1e-6)

@@ -135,3 +135,21 @@ def test_image_defects() -> None:
     half = np.zeros((40, 40), np.uint8)
     half[:, 20:] = 120
     assert image_defect(half) is None
+
+
+def test_the_point_fit_solves_weighted_least_squares_and_survives_a_singular_design() -> None:
+    """The normal-equation fit of the point estimate equals SVD least squares; a design of one
+    repeated column (singular normal equations) still gives the least-squares answer."""
+    from megovista_core.depth.point import _weighted_fit
+
+    rng = np.random.default_rng(3)
+    du, dv = rng.uniform(-8, 8, 40), rng.uniform(-8, 8, 40)
+    A = np.stack([np.ones(40), du, dv, du * du, du * dv, dv * dv], 1)
+    z = 0.5 + 0.01 * du - 0.002 * dv + 1e-4 * du * dv + 1e-3 * rng.standard_normal(40)
+    w = rng.uniform(0.0, 1.0, 40)
+    sw = np.sqrt(w)
+    ref = np.linalg.lstsq(A * sw[:, None], z * sw, rcond=None)[0]
+    np.testing.assert_allclose(_weighted_fit(A, z, w), ref, rtol=1e-9, atol=1e-12)
+    flat = np.ones((10, 3))                      # every row alike: rank 1
+    got = _weighted_fit(flat, np.full(10, 0.7), np.ones(10))
+    assert np.all(np.isfinite(got)) and abs(got.sum() - 0.7) < 1e-9
