@@ -198,7 +198,7 @@ def refine_subpixel(ref: NDArray, partner: NDArray, disparity: NDArray[np.float3
     k = (window, window)
     ys = np.ascontiguousarray(np.broadcast_to(np.arange(H, dtype=F32)[:, None], (H, W)))
     cols = np.arange(x0, x0 + W, dtype=F32)[None, :]
-    start = _nan_to(disparity, 0.0).astype(F32)
+    start = _nan_to(disparity, 0.0)
     d = start.copy()
     a0 = a - cv2.boxFilter(a, cv2.CV_32F, k)
     for _ in range(iterations):

@@ -54,6 +54,8 @@ Array = NDArray[np.float64]
 # Landmarks MediaPipe's landmarks-to-rect step uses (wrist, thumb CMC/MCP/IP, index MCP/PIP,
 # middle MCP/PIP, ring MCP/PIP, pinky MCP/PIP) and the knuckles that set the hand's direction.
 _PALM_SET = np.array([0, 1, 2, 3, 5, 6, 9, 10, 13, 14, 17, 18])
+# Keypoints a new hand needs inside the image (a live track goes on with fewer).
+_NEW_HAND_KEYPOINTS = 11
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -229,16 +231,10 @@ class _Hit:
 
 @dataclass
 class _Track:
-    """A live hand: its last crop and landmarks (camera pixels; inside the image, inside the
-    lens' field, inside the crop), its presence, and its handedness log-odds summed over its
-    frames and of the last frame."""
+    """A live hand: the landmark model's last answer on it, and its handedness log-odds summed
+    over its frames and of the last frame."""
 
-    crop: Crop
-    uv: Array
-    ok: NDArray[np.bool_]
-    lens: NDArray[np.bool_]
-    in_crop: NDArray[np.bool_]
-    presence: float
+    hit: _Hit
     right_evidence: float
     last_evidence: float
     frames: int
@@ -354,7 +350,7 @@ class MediaPipeDetector:
 
     def _is_tracked(self, uv_center: Array) -> bool:
         for tr in self._tracks:
-            box = keypoint_box(tr.uv, tr.ok, 10**9, 10**9, 0.1)
+            box = keypoint_box(tr.hit.uv, tr.hit.ok, 10**9, 10**9, 0.1)
             if box[0] <= uv_center[0] <= box[2] and box[1] <= uv_center[1] <= box[3]:
                 return True
         return False
@@ -385,7 +381,7 @@ class MediaPipeDetector:
 
     def _new_track(self, hit: _Hit) -> _Track:
         e = self._right_evidence(hit.lm)
-        return _Track(hit.crop, hit.uv, hit.ok, hit.lens, hit.in_crop, hit.lm.presence, e, e, 1)
+        return _Track(hit, e, e, 1)
 
     def detect(self, image: NDArray[np.uint8] | None, timestamp_ns: int = 0, index: int = 0,
                seeds: list[Array] | None = None, turn: Array | None = None) -> list[HandDetection]:
@@ -417,18 +413,17 @@ class MediaPipeDetector:
         for tr in self._tracks:
             # Keypoints beyond the image's edge but inside the lens' field still place the crop:
             # a hand that leaves the image partly is followed while enough of it stays in view.
-            crop = self._crop_from_landmarks(tr.uv, tr.lens, turn)
+            crop = self._crop_from_landmarks(tr.hit.uv, tr.hit.lens, turn)
             if crop is None:
                 continue
             hit = self._landmark(img, crop)
             if hit.lm.presence < p.min_tracking_confidence or hit.ok.sum() < p.min_tracked_keypoints:
                 continue
-            tr.crop, tr.uv, tr.ok, tr.lens, tr.in_crop = hit.crop, hit.uv, hit.ok, hit.lens, hit.in_crop
-            tr.presence = hit.lm.presence
+            tr.hit = hit
             tr.last_evidence = self._right_evidence(hit.lm)
             tr.right_evidence += tr.last_evidence
             tr.frames += 1
-            if any(self._same_hand(tr.uv, tr.ok, k.uv, k.ok) for k in kept):
+            if any(self._same_hand(hit.uv, hit.ok, k.hit.uv, k.hit.ok) for k in kept):
                 continue
             kept.append(tr)
         self._tracks = kept
@@ -440,7 +435,7 @@ class MediaPipeDetector:
             if self._is_tracked(0.5 * (box[:2] + box[2:])):
                 continue
             hit = self.in_box(img, box)
-            if hit is not None and not any(self._same_hand(hit.uv, hit.ok, t.uv, t.ok) for t in self._tracks):
+            if hit is not None and not any(self._same_hand(hit.uv, hit.ok, t.hit.uv, t.hit.ok) for t in self._tracks):
                 self._tracks.append(self._new_track(hit))
         if len(self._tracks) < p.max_hands:
             sweep = (p.static_image_mode or self._last_palm_ns is None
@@ -470,12 +465,12 @@ class MediaPipeDetector:
         predict (the crop tracking will see); None when no hand is present."""
         p = self.params
         hit = self._landmark(img, crop)
-        if hit.lm.presence < p.min_tracking_confidence or hit.ok.sum() < 11:
+        if hit.lm.presence < p.min_tracking_confidence or hit.ok.sum() < _NEW_HAND_KEYPOINTS:
             return None
         refined = self._crop_from_landmarks(hit.uv, hit.ok)
         if refined is not None:
             again = self._landmark(img, refined)
-            if again.lm.presence >= p.min_tracking_confidence and again.ok.sum() >= 11:
+            if again.lm.presence >= p.min_tracking_confidence and again.ok.sum() >= _NEW_HAND_KEYPOINTS:
                 return again
         return hit
 
@@ -526,17 +521,18 @@ class MediaPipeDetector:
             if not ok or self._is_tracked(centre):
                 continue
             hit = self._confirm(img, self._crop_from_palm(view, palm))
-            if hit is None or any(self._same_hand(hit.uv, hit.ok, t.uv, t.ok) for t in self._tracks):
+            if hit is None or any(self._same_hand(hit.uv, hit.ok, t.hit.uv, t.hit.ok) for t in self._tracks):
                 continue
             self._tracks.append(self._new_track(hit))
 
     def _detection(self, tr: _Track) -> HandDetection:
-        m = self.model
-        conf = np.where(tr.ok & tr.in_crop, tr.presence, np.where(tr.ok, 0.5 * tr.presence, 0.0))
-        kp = np.concatenate([tr.uv, conf[:, None]], 1)
-        box = keypoint_box(tr.uv, tr.ok, m.width, m.height, self.params.box_margin)
+        m, hit = self.model, tr.hit
+        presence = hit.lm.presence
+        conf = np.where(hit.ok & hit.in_crop, presence, np.where(hit.ok, 0.5 * presence, 0.0))
+        kp = np.concatenate([hit.uv, conf[:, None]], 1)
+        box = keypoint_box(hit.uv, hit.ok, m.width, m.height, self.params.box_margin)
         side = "right" if (tr.right_evidence if self.params.track_handedness else tr.last_evidence) >= 0.0 else "left"
-        return HandDetection(box, tr.presence, side, kp)
+        return HandDetection(box, presence, side, kp)
 
 
 class PerspectiveLandmarker:
